@@ -24,6 +24,7 @@ import numpy as np
 from mujoco import rollout
 
 import guided_jax as gj
+from guided_jax.data.backend_mjx import BATCH, MjxSimulator
 from guided_jax.data.episodes import EpisodeConfig, sample_episodes, simulation_model, targets_per_sample
 from guided_jax.data.generate import make_simulator
 
@@ -74,7 +75,7 @@ def main() -> None:
         steps = n * config.physics_steps
         rows.append(dict(backend=backend, kind=kind, episodes=n, seconds=seconds,
                          steps_per_s=steps / seconds, episodes_per_s=n / seconds, **extra))  # fmt: skip
-        print(f"{backend:7s} {kind:13s} {n:7d} ep  {seconds:8.3f} s  {steps / seconds / 1e6:8.3f} M steps/s"
+        print(f"{backend:7s} {kind:15s} {n:7d} ep  {seconds:8.3f} s  {steps / seconds / 1e6:8.3f} M steps/s"
               f"  {n / seconds:10.0f} ep/s", flush=True)  # fmt: skip
 
     print(f"robot {robot.name}, {config.physics_steps} physics steps per episode, machine: {machine}")
@@ -89,6 +90,13 @@ def main() -> None:
             first = time.perf_counter() - start
             record(backend, "simulate", n, _best_of(args.repeat, lambda: sim.simulate(params)), first_call_s=first)
             sim.__exit__(None, None, None)
+            if backend == "mjx" and n > BATCH:  # for scale: the whole request in one compiled call
+                sim = MjxSimulator(model, config, batch=n)
+                start = time.perf_counter()
+                sim.simulate(params)
+                first = time.perf_counter() - start
+                seconds = _best_of(args.repeat, lambda: sim.simulate(params))
+                record("mjx", f"simulate-b{n}", n, seconds, first_call_s=first)
             seconds = _best_of(1, lambda: gj.generate_dataset(robot, n, backend=backend, threads=args.threads))
             record(backend, "generate", n, seconds)
     if args.all_robots:

@@ -1,0 +1,252 @@
+"""Constrained ELBO training: one jit-compiled step, validation, checkpoints, resumption.
+
+A run folder holds ``log.jsonl`` (one JSON line per evaluation), ``best.gjm`` (the model with
+the best validation NLL, a ``save_model`` file) and ``last.ckpt`` (model, optimiser state,
+multipliers and step; an interrupted run resumes from it). Batches depend only on the seed
+and the step number, so a resumed run reaches the same parameters as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from tqdm.auto import tqdm
+
+from guided_jax.data.dataset import Dataset, write_atomically
+from guided_jax.model.config import ModelConfig
+from guided_jax.model.io import ModelFormatError, model_like, read_pytree, save_model, write_pytree
+from guided_jax.model.trained import Normalizer, TrajectoryModel, init_model
+from guided_jax.train.evaluate import reconstruction_errors, validation_terms
+from guided_jax.train.losses import elbo_terms
+from guided_jax.train.multipliers import Multipliers, init_multipliers, update_multipliers
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings (paper appendix). ``None`` batch/mixup pick the paper's per space."""
+
+    steps: int = 20_000
+    batch_size: int | None = None  # 256 for end-effector data, 128 for joint data
+    learning_rate: float = 5e-4
+    betas: tuple[float, float] = (0.9, 0.999)
+    rec_threshold: float = -3.0  # xi_rec: mean NLL per predicted scalar (normalised units), nats
+    kl_threshold: float = 0.5  # xi_kl: mean KL per latent scalar, nats
+    multiplier_rate: float = 0.01  # eta
+    multiplier_bounds: tuple[float, float] = (1e-2, 1e2)
+    mixup: bool | None = None  # on for joint data
+    mixup_alpha: float = 0.4
+    eval_every: int = 500
+    eval_size: int = 256  # validation trajectories decoded autoregressively for the error
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "eval_every", "eval_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}")
+        if self.batch_size is not None and self.batch_size < 1:
+            raise ValueError(f"batch_size must be a positive integer, got {self.batch_size}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"learning_rate must be positive, got {self.learning_rate}")
+
+    def resolved(self, space: str) -> "TrainConfig":
+        return dataclasses.replace(
+            self,
+            batch_size=self.batch_size or (128 if space == "joint" else 256),
+            mixup=(space == "joint") if self.mixup is None else self.mixup,
+        )
+
+
+def space_array(data: Dataset, space: str) -> np.ndarray:
+    if space == "ee":
+        return data.ee
+    if space == "joint":
+        return data.joints
+    raise ValueError(f"space must be 'ee' or 'joint', got {space!r}")
+
+
+def _optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
+    return optax.radam(cfg.learning_rate, b1=cfg.betas[0], b2=cfg.betas[1])
+
+
+def _batch_indices(key, step, n: int, batch: int):
+    """Indices of the batch at ``step``: a fresh permutation of the training set per epoch."""
+    per_epoch = max(n // batch, 1)
+    perm = jax.random.permutation(jax.random.fold_in(key, step // per_epoch), n)
+    return jax.lax.dynamic_slice_in_dim(perm, (step % per_epoch) * batch, min(batch, n))
+
+
+def _mixup(key, x, alpha: float):
+    """Convex combinations of trajectory pairs (mixup), weights ~ Beta(alpha, alpha)."""
+    k1, k2 = jax.random.split(key)
+    weight = jax.random.beta(k1, alpha, alpha, (x.shape[0], 1, 1))
+    return weight * x + (1 - weight) * x[jax.random.permutation(k2, x.shape[0])]
+
+
+def make_train_step(cfg: TrainConfig, train_x: jax.Array):
+    """The jit-compiled step ``(model, opt_state, lam, step) -> (model, opt_state, lam, metrics)``."""
+    optimizer = _optimizer(cfg)
+    data_key, noise_key = jax.random.split(jax.random.key(cfg.seed))
+    n = train_x.shape[0]
+
+    def loss_fn(cvae, lam, x, key):
+        keys = jax.random.split(key, x.shape[0])
+        rec, kl = jax.vmap(lambda xi, ki: elbo_terms(cvae, xi, key=ki))(x, keys)
+        rec, kl = rec.mean(), kl.mean()
+        c = cvae.config
+        n_rec, n_kl = (x.shape[1] - 2) * c.data_dim, c.num_latents * c.latent_dim
+        loss = lam.rec * rec * n_rec + lam.kl * kl * n_kl  # totals: equal multipliers give the ELBO
+        return loss, (rec, kl)
+
+    @eqx.filter_jit
+    def step_fn(model: TrajectoryModel, opt_state, lam: Multipliers, step):
+        x = train_x[_batch_indices(data_key, step, n, cfg.batch_size)]
+        key = jax.random.fold_in(noise_key, step)
+        if cfg.mixup:
+            x = _mixup(jax.random.fold_in(key, 1), x, cfg.mixup_alpha)
+        x = model.normalizer.encode(x)
+        (loss, (rec, kl)), grads = eqx.filter_value_and_grad(loss_fn, has_aux=True)(model.cvae, lam, x, key)
+        updates, opt_state = optimizer.update(grads, opt_state, eqx.filter(model.cvae, eqx.is_array))
+        cvae = eqx.apply_updates(model.cvae, updates)
+        lam = update_multipliers(
+            lam, jax.lax.stop_gradient(rec), jax.lax.stop_gradient(kl), rec_threshold=cfg.rec_threshold,
+            kl_threshold=cfg.kl_threshold, rate=cfg.multiplier_rate, bounds=cfg.multiplier_bounds,
+        )  # fmt: skip
+        return eqx.tree_at(lambda m: m.cvae, model, cvae), opt_state, lam, {"loss": loss, "rec": rec, "kl": kl}
+
+    return optimizer, step_fn
+
+
+def _ckpt_header(model_header: dict, cfg: TrainConfig, step: int, best: float) -> dict:
+    return {"kind": "checkpoint", "model": model_header, "train_config": _jsonable(cfg), "step": step, "best": best}
+
+
+def _jsonable(cfg) -> dict:
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def train(
+    data: Dataset | tuple[np.ndarray, np.ndarray],
+    *,
+    space: str,
+    model_config: ModelConfig,
+    train_config: TrainConfig = TrainConfig(),
+    out: str | os.PathLike,
+    robot: str | None = None,
+    split: tuple[int | None, int, int] = (20_000, 2_048, 2_048),
+    progress: bool = False,
+    on_eval: Callable[[dict[str, Any]], None] | None = None,
+) -> TrajectoryModel:
+    """Train a CVAE on ``data`` (a Dataset, split by ``split``; or ``(train, val)`` arrays in
+    physical units, (N, T, d)) and return the best model on validation NLL.
+
+    A run folder ``out`` with a ``last.ckpt`` of the same settings is resumed; ``steps`` is the
+    total to reach. ``on_eval(metrics)`` is called after each evaluation and checkpoint.
+    """
+    cfg = train_config.resolved(space)
+    if isinstance(data, Dataset):
+        train_set, val_set, _ = data.split(*split)
+        train_np, val_np = space_array(train_set, space), space_array(val_set, space)
+        robot = robot or data.robot
+        extra = {"dataset": data.metadata, "robot": data.robot, "split": list(split)}
+    else:
+        train_np, val_np = data
+        extra = {}
+    if train_np.shape[-1] != model_config.data_dim:
+        raise ValueError(f"{space} data have {train_np.shape[-1]} dimensions; model_config.data_dim is "
+                         f"{model_config.data_dim}")  # fmt: skip
+    if train_np.shape[1] > model_config.max_horizon:
+        raise ValueError(f"trajectories of {train_np.shape[1]} samples exceed max_horizon {model_config.max_horizon}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path, log_path, best_path = out / "last.ckpt", out / "log.jsonl", out / "best.gjm"
+
+    model = init_model(model_config, space=space, robot=robot or "unknown", normalizer=Normalizer.fit(train_np),
+                       key=jax.random.key(cfg.seed))  # fmt: skip
+    optimizer, step_fn = make_train_step(cfg, jnp.asarray(train_np, jnp.float32))
+    opt_state = optimizer.init(eqx.filter(model.cvae, eqx.is_array))
+    lam, step, best = init_multipliers(), 0, math.inf
+    model_header = {"config": model_config.to_dict(), "space": space, "robot": model.robot}
+    if ckpt_path.exists():
+        header, (model, opt_state, lam) = _load_checkpoint(ckpt_path, model_header, cfg, (model, opt_state, lam))
+        step, best = header["step"], header["best"]
+        _truncate_log(log_path, step)
+
+    val_x = jnp.asarray(val_np, jnp.float32)
+    eval_x = val_x[: cfg.eval_size]
+    bar = tqdm(total=cfg.steps, initial=step, disable=not progress, unit="step", desc=f"train {out.name}")
+    window: list[dict] = []
+    started = time.perf_counter()
+    try:
+        while step < cfg.steps:
+            model, opt_state, lam, metrics = step_fn(model, opt_state, lam, jnp.asarray(step))
+            step += 1
+            window.append(metrics)
+            bar.update(1)
+            if step % cfg.eval_every == 0 or step == cfg.steps:
+                rec, kl = validation_terms(model.cvae, model.normalizer.encode(val_x), jax.random.key(1))
+                c = model_config
+                val_nll = float(rec) * (val_x.shape[1] - 2) * c.data_dim + float(kl) * c.num_latents * c.latent_dim
+                record = {
+                    "step": step,
+                    **{k: float(np.mean([float(m[k]) for m in window])) for k in ("loss", "rec", "kl")},
+                    "lambda_rec": float(lam.rec),
+                    "lambda_kl": float(lam.kl),
+                    "val_rec": float(rec),
+                    "val_kl": float(kl),
+                    "val_nll": val_nll,
+                    **{k: float(v) for k, v in reconstruction_errors(model, eval_x).items()},
+                    "seconds": time.perf_counter() - started,
+                }
+                window = []
+                if not math.isfinite(record["loss"]):
+                    raise FloatingPointError(f"training diverged at step {step}: loss {record['loss']}")
+                if val_nll < best:
+                    best = val_nll
+                    save_model(best_path, model, extra={**extra, "step": step, "val_nll": val_nll,
+                                                         "train_config": _jsonable(cfg)})  # fmt: skip
+                write_pytree(ckpt_path, _ckpt_header(model_header, cfg, step, best), (model, opt_state, lam))
+                with open(log_path, "a") as log:
+                    log.write(json.dumps(record) + "\n")
+                bar.set_postfix(rec=f"{record['rec']:.3f}", kl=f"{record['kl']:.3f}", val=f"{val_nll:.1f}")
+                if on_eval:
+                    on_eval(record)
+    finally:
+        bar.close()
+    from guided_jax.model.io import load_model
+
+    return load_model(best_path)
+
+
+def _load_checkpoint(path: Path, model_header: dict, cfg: TrainConfig, like):
+    def like_from_header(header):
+        if header.get("kind") != "checkpoint":
+            raise ModelFormatError(f"{str(path)!r} is not a training checkpoint")
+        saved = {k: v for k, v in header["train_config"].items() if k != "steps"}
+        if header["model"] != model_header or saved != {k: v for k, v in _jsonable(cfg).items() if k != "steps"}:
+            raise ValueError(
+                f"{str(path)!r} belongs to a run with other settings; use another --out or the same settings"
+            )
+        model_like(header["model"])
+        return like
+
+    return read_pytree(path, like_from_header)
+
+
+def _truncate_log(log_path: Path, step: int) -> None:
+    """Drop log lines written after the checkpoint (an interrupted evaluation)."""
+    if not log_path.exists():
+        return
+    lines = [line for line in log_path.read_text().splitlines() if line and json.loads(line)["step"] <= step]
+    write_atomically(log_path, lambda f: f.write("".join(line + "\n" for line in lines).encode()))

@@ -1,0 +1,39 @@
+"""The two terms of the (constrained) ELBO, per trajectory, in nats."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, PRNGKeyArray
+
+from guided_jax.model.cvae import CVAE
+
+LOG_2PI = math.log(2 * math.pi)
+
+
+def gaussian_nll(x: Float[Array, "..."], mean: Float[Array, "..."], std: Float[Array, "..."]) -> Float[Array, "..."]:
+    """Elementwise ``-log N(x; mean, std²)``."""
+    return 0.5 * jnp.square((x - mean) / std) + jnp.log(std) + 0.5 * LOG_2PI
+
+
+def kl_diag_gaussians(mean_q, std_q, mean_p, std_p) -> Float[Array, "..."]:
+    """Elementwise ``KL(N(mean_q, std_q²) || N(mean_p, std_p²))``."""
+    var_ratio = jnp.square(std_q / std_p)
+    return 0.5 * (var_ratio + jnp.square((mean_q - mean_p) / std_p) - 1.0 - jnp.log(var_ratio))
+
+
+def elbo_terms(cvae: CVAE, x: Float[Array, "T d"], *, key: PRNGKeyArray) -> tuple[Array, Array]:
+    """Reconstruction NLL of ``x_2..x_T-1`` and KL(q || p) for one normalised trajectory.
+
+    Both are means per element (per predicted scalar; per latent scalar), so that thresholds
+    do not depend on T, d, K or m; multiply by the element counts for the totals.
+    """
+    mean_q, std_q = cvae.posterior(x)
+    mean_p, std_p = cvae.prior(x[0], x[-1], x.shape[0])
+    z = mean_q + std_q * jax.random.normal(key, mean_q.shape)
+    mean_x, std_x = cvae.teacher_forced(x, z)
+    rec = gaussian_nll(x[1:-1], mean_x, std_x).mean()
+    kl = kl_diag_gaussians(mean_q, std_q, mean_p, std_p).mean()
+    return rec, kl

@@ -1,0 +1,127 @@
+"""The CVAE: attention against a reference, masks and causality, encoder symmetry, file format."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from guided_jax.model import (
+    ModelConfig,
+    ModelFormatError,
+    Normalizer,
+    init_model,
+    load_model,
+    paper_config,
+    save_model,
+    tiny_config,
+)
+from guided_jax.model.attention import attend, reference_attention
+
+
+@pytest.fixture(scope="module")
+def model():
+    return init_model(tiny_config(3), space="ee", robot="panda", key=jax.random.key(0))
+
+
+@pytest.mark.parametrize("heads,dh,n,s", [(8, 2, 7, 7), (2, 8, 5, 3), (1, 4, 1, 6)])
+def test_fused_attention_matches_reference(heads, dh, n, s):
+    kq, kk, kv, km = jax.random.split(jax.random.key(heads * 100 + n), 4)
+    q = jax.random.normal(kq, (n, heads, dh))
+    k, v = jax.random.normal(kk, (s, heads, dh)), jax.random.normal(kv, (s, heads, dh))
+    mask = jax.random.bernoulli(km, 0.7, (n, s)).at[:, 0].set(True)  # every query sees something
+    for m in (None, mask):
+        np.testing.assert_allclose(attend(q, k, v, m), reference_attention(q, k, v, m), rtol=1e-5, atol=1e-6)
+
+
+def test_shapes_of_every_part(model):
+    cfg = model.config
+    x = jax.random.normal(jax.random.key(1), (20, 3))
+    mean, std = model.cvae.posterior(x)
+    assert mean.shape == std.shape == (cfg.num_latents, cfg.latent_dim) and (std > 0).all()
+    pm, ps = model.cvae.prior(x[0], x[-1], 20)
+    assert pm.shape == ps.shape == mean.shape
+    tm, ts = model.cvae.teacher_forced(x, mean)
+    assert tm.shape == ts.shape == (18, 3) and (ts >= cfg.min_std).all()
+    paper = init_model(paper_config(7), space="joint", robot="iiwa", key=jax.random.key(2))
+    assert len(paper.cvae.decoder.layers) == 10 and paper.cvae.decoder.layers[0].self_attention.attention.heads == 8
+
+
+def test_decoder_is_causal(model):
+    """Changing a future token never changes an earlier prediction."""
+    dec, z = model.cvae.decoder, jnp.ones((2, 4))
+    tokens = jax.random.normal(jax.random.key(3), (12, 3))
+    times = jnp.concatenate([jnp.array([11]), jnp.arange(11)])
+    mean, std = dec(tokens, times, z)
+    for p in (3, 7, 11):
+        changed = tokens.at[p].add(5.0)
+        mean2, std2 = dec(changed, times, z)
+        np.testing.assert_array_equal(mean2[:p], mean[:p])
+        np.testing.assert_array_equal(std2[:p], std[:p])
+        assert not np.allclose(mean2[p], mean[p])
+
+
+def test_encoder_is_a_function_of_the_set_of_timed_samples(model):
+    """PerceiverIO reads (sample, time) pairs as a set: permuting pairs changes nothing, while
+    the time embedding makes the order of samples in time matter."""
+    enc = model.cvae.posterior_net
+    enc = eqx.tree_at(lambda e: e.embed.positions, enc, jax.random.normal(jax.random.key(8), (64, 16)))
+    x = jax.random.normal(jax.random.key(4), (16, 3))
+    times = jnp.arange(16)
+    perm = jax.random.permutation(jax.random.key(5), 16)
+    np.testing.assert_allclose(enc(x[perm], times[perm])[0], enc(x, times)[0], rtol=1e-5, atol=1e-6)
+    assert not np.allclose(enc(x[perm], times)[0], enc(x, times)[0], atol=1e-4)
+
+
+def test_encoder_padding_mask_hides_padded_samples(model):
+    x = jax.random.normal(jax.random.key(6), (10, 3))
+    valid = jnp.arange(10) < 6
+    garbage = x.at[6:].set(1e3)
+    np.testing.assert_allclose(model.cvae.posterior(garbage, valid)[0], model.cvae.posterior(x, valid)[0], atol=1e-6)
+
+
+def test_prior_depends_on_endpoints_and_horizon(model):
+    a, b = jnp.zeros(3), jnp.ones(3)
+    base = model.cvae.prior(a, b, 64)[0]
+    assert not np.allclose(model.cvae.prior(a, b, 32)[0], base)
+    assert not np.allclose(model.cvae.prior(b, a, 64)[0], base)
+
+
+def test_vmap_over_a_batch_equals_a_loop(model):
+    x = jax.random.normal(jax.random.key(7), (4, 12, 3))
+    batched = jax.vmap(model.cvae.posterior)(x)[0]
+    for i in range(4):
+        np.testing.assert_allclose(batched[i], model.cvae.posterior(x[i])[0], rtol=1e-5, atol=1e-6)
+
+
+def test_save_load_round_trip(tmp_path, model):
+    norm = Normalizer.fit(np.random.default_rng(0).normal(size=(5, 8, 3)) * 3 + 1)
+    trained = eqx.tree_at(lambda m: m.normalizer, model, norm)
+    path = save_model(tmp_path / "m.gjm", trained, extra={"note": "test"})
+    back = load_model(path)
+    assert eqx.tree_equal(back, trained)
+    assert back.config == trained.config and back.space == "ee" and back.robot == "panda"
+
+
+def test_damaged_or_mismatched_files_raise(tmp_path, model):
+    path = save_model(tmp_path / "m.gjm", model)
+    raw = path.read_bytes()
+    (tmp_path / "cut.gjm").write_bytes(raw[:-10])
+    with pytest.raises(ModelFormatError, match="checksum"):
+        load_model(tmp_path / "cut.gjm")
+    (tmp_path / "other.gjm").write_bytes(b"PK\x03\x04" + raw[4:])
+    with pytest.raises(ModelFormatError, match="not a guided_jax model"):
+        load_model(tmp_path / "other.gjm")
+    header_at = raw.index(b'"embed_dim": 16')
+    (tmp_path / "wrong.gjm").write_bytes(raw[:header_at] + b'"embed_dim": 32' + raw[header_at + 15 :])
+    with pytest.raises(ModelFormatError, match="does not match"):
+        load_model(tmp_path / "wrong.gjm")
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="divisible by decoder_heads"):
+        ModelConfig(embed_dim=16, decoder_heads=3)
+    with pytest.raises(ValueError, match="num_latents must be a positive integer"):
+        ModelConfig(num_latents=0)
+    with pytest.raises(ValueError, match="unknown model config keys"):
+        ModelConfig.from_dict({"embed_dims": 3})
