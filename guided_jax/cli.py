@@ -35,6 +35,23 @@ def _datagen(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train(args: argparse.Namespace) -> int:
+    from guided_jax.data import Dataset
+    from guided_jax.model import named_config
+    from guided_jax.train import TrainConfig, train
+
+    data = Dataset.load(args.data)
+    dim = 3 if args.space == "ee" else data.joints.shape[-1]
+    overrides = {k: v for k, v in (("batch_size", args.batch_size), ("eval_every", args.eval_every)) if v}
+    config = TrainConfig(steps=args.steps, seed=args.seed, **overrides)
+    model = train(
+        data, space=args.space, model_config=named_config(args.config, dim), train_config=config, out=args.out,
+        split=(args.train_size, args.val_size, args.test_size), progress=not args.quiet,
+    )  # fmt: skip
+    print(f"best model: {args.out}/best.gjm ({model.config.decoder_layers} decoder layers, space {model.space})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from guided_jax import __version__
     from guided_jax.data import BACKENDS
@@ -54,6 +71,23 @@ def build_parser() -> argparse.ArgumentParser:
     datagen.add_argument("--threads", type=_positive_int, default=None, help="MuJoCo C threads (default: all cores)")
     datagen.add_argument("--quiet", action="store_true", help="no progress bar")
     datagen.set_defaults(run=_datagen)
+
+    from guided_jax.model import CONFIGS, SPACES
+
+    trainer = commands.add_parser("train", help="train a CVAE on a dataset file (resumes an interrupted run)")
+    trainer.add_argument("--data", required=True, help="dataset file from guided-jax datagen")
+    trainer.add_argument("--space", choices=SPACES, default="ee", help="end-effector (ee) or joint space")
+    trainer.add_argument("--config", choices=tuple(CONFIGS), default="paper", help="model size")
+    trainer.add_argument("--out", required=True, help="run folder, e.g. runs/panda-ee")
+    trainer.add_argument("--steps", type=_positive_int, default=20_000, help="total optimisation steps")
+    trainer.add_argument("--batch-size", type=_positive_int, default=None, help="default 256 (ee) / 128 (joint)")
+    trainer.add_argument("--eval-every", type=_positive_int, default=None, help="steps between evaluations")
+    trainer.add_argument("--train-size", type=_positive_int, default=20_000)
+    trainer.add_argument("--val-size", type=_positive_int, default=2_048)
+    trainer.add_argument("--test-size", type=_positive_int, default=2_048)
+    trainer.add_argument("--seed", type=int, default=0)
+    trainer.add_argument("--quiet", action="store_true", help="no progress bar")
+    trainer.set_defaults(run=_train)
     return parser
 
 

@@ -37,7 +37,7 @@ def test_episode_parameters_depend_only_on_seed_and_index(panda):
 def test_mjx_equals_mujoco_c_within_float32_tolerance(panda):
     from guided_jax.data.backend_mjx import MjxSimulator
 
-    params = sample_episodes(panda, SHORT, 3, np.arange(3))
+    params = sample_episodes(panda, SHORT, 2, np.arange(3))
     assert params.via_steps.any() and not params.via_steps.all()  # both kinds of episode
     model = simulation_model(panda, SHORT)
     with MujocoSimulator(model, SHORT, threads=2) as c_sim:

@@ -17,7 +17,10 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 
+import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 
@@ -77,20 +80,35 @@ class EpisodeParams:
         return len(self.index)
 
 
+@functools.partial(jax.jit, static_argnames=("via_steps",))
+def _draw(seed, indices, low, high, via_probability, via_steps):
+    def one(i):
+        keys = jax.random.split(jax.random.fold_in(jax.random.key(seed), i), 5)
+        start, goal, via = (jax.random.uniform(k, low.shape, minval=low, maxval=high) for k in keys[:3])
+        has_via = jax.random.uniform(keys[3]) < via_probability
+        k = jax.random.randint(keys[4], (), via_steps[0], via_steps[1] + 1)
+        return start, goal, jnp.where(has_via, via, goal), jnp.where(has_via, k, 0)
+
+    return jax.vmap(one)(indices)
+
+
 def sample_episodes(robot: Robot, config: EpisodeConfig, seed: int, indices: np.ndarray) -> EpisodeParams:
-    """Draw the parameters of the episodes ``indices`` (each from its own ``(seed, i)`` stream)."""
+    """Draw the parameters of the episodes ``indices``; episode i uses the key ``fold_in(seed, i)``.
+
+    Drawn with JAX's counter-based PRNG on the CPU, which gives the same bits on every machine.
+    """
     low, high = robot.joint_range[:, 0], robot.joint_range[:, 1]
     span = config.margin * (high - low)
-    low, high = low + span, high - span
-    rows = []
-    for i in indices:
-        rng = np.random.default_rng([seed, int(i)])
-        start, goal, via = (rng.uniform(low, high) for _ in range(3))
-        has_via = rng.uniform() < config.via_probability
-        k = int(rng.integers(config.via_steps[0], config.via_steps[1] + 1)) if has_via else 0
-        rows.append((start, goal, via if has_via else goal, k))
-    start, goal, via, k = (np.array(column) for column in zip(*rows))
-    return EpisodeParams(np.asarray(indices, dtype=np.int64), start, goal, via, k.astype(np.int64))
+    with jax.default_device(jax.devices("cpu")[0]):
+        drawn = _draw(
+            int(seed), jnp.asarray(indices, dtype=jnp.uint32), jnp.asarray(low + span, jnp.float32),
+            jnp.asarray(high - span, jnp.float32), config.via_probability, tuple(config.via_steps),
+        )  # fmt: skip
+    start, goal, via, k = (np.asarray(a) for a in drawn)
+    return EpisodeParams(
+        np.asarray(indices, dtype=np.int64), start.astype(np.float64), goal.astype(np.float64),
+        via.astype(np.float64), k.astype(np.int64),
+    )  # fmt: skip
 
 
 def targets_per_sample(params: EpisodeParams, config: EpisodeConfig) -> np.ndarray:

@@ -11,6 +11,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Literal
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -58,10 +59,15 @@ def model_fingerprint(model: mujoco.MjModel) -> str:
     return digest.hexdigest()
 
 
+@eqx.filter_jit
+def _batched_fk(kinematics, q):
+    return jax.vmap(kinematics)(q)
+
+
 def _end_effector(robot: Robot, joints: np.ndarray) -> np.ndarray:
     """(n, T, dof) joints -> (n, T, 3) end-effector positions, float32, via ``robot.fk``."""
-    fk = jax.jit(jax.vmap(jax.vmap(robot.fk)))
-    return np.asarray(fk(jnp.asarray(joints, dtype=jnp.float32)))
+    flat = jnp.asarray(joints.reshape(-1, joints.shape[-1]), dtype=jnp.float32)
+    return np.asarray(_batched_fk(robot.kinematics, flat)).reshape(*joints.shape[:2], 3)
 
 
 def _check_output(out: Path) -> None:
@@ -180,8 +186,9 @@ def generate_dataset(
                 )
             take = min(int(stable.sum()), int(episodes) - total)
             kept.append(joints[stable][:take])
-            # Dropped episodes are counted up to the last one used.
-            used = np.flatnonzero(stable)[take - 1] + 1 if take else len(stable)
+            # Dropped episodes are counted up to the last episode used (the last chunk stops early).
+            finished = total + take == episodes
+            used = np.flatnonzero(stable)[take - 1] + 1 if finished else len(stable)
             dropped += int((~stable[:used]).sum())
             total += take
             bar.update(take)

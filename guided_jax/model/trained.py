@@ -25,7 +25,9 @@ class Normalizer(eqx.Module):
         """From data (N, T, d): mean and std over episodes and time; constant dims get scale 1."""
         flat = np.asarray(x, dtype=np.float64).reshape(-1, x.shape[-1])
         std = flat.std(axis=0)
-        return cls(jnp.asarray(flat.mean(axis=0), jnp.float32), jnp.asarray(np.where(std > 1e-6, std, 1.0), jnp.float32))
+        return cls(
+            jnp.asarray(flat.mean(axis=0), jnp.float32), jnp.asarray(np.where(std > 1e-6, std, 1.0), jnp.float32)
+        )
 
     def encode(self, x: Float[Array, "... d"]) -> Float[Array, "... d"]:
         return (x - self.mean) / self.scale

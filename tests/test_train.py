@@ -1,0 +1,147 @@
+"""Training: the ELBO terms, the multiplier rule, overfitting, checkpoints and resumption."""
+
+import json
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import guided_jax as gj
+from guided_jax.cli import main
+from guided_jax.model import load_model, tiny_config
+from guided_jax.train import (
+    TrainConfig,
+    gaussian_nll,
+    init_multipliers,
+    kl_diag_gaussians,
+    reconstruction_errors,
+    train,
+    update_multipliers,
+)
+from guided_jax.train.evaluate import greedy_decode
+
+FAST = dict(eval_size=4, batch_size=8, learning_rate=3e-3)
+
+
+@pytest.fixture(scope="module")
+def trajectories():
+    data = gj.generate_dataset(
+        "panda", 24, seed=0, backend="mujoco", config=gj.EpisodeConfig(horizon=16, via_steps=(2, 6))
+    )
+    return data
+
+
+def test_gaussian_nll_and_kl_closed_forms():
+    assert float(gaussian_nll(jnp.array(1.0), jnp.array(1.0), jnp.array(1.0))) == pytest.approx(
+        0.5 * math.log(2 * math.pi)
+    )
+    mean, std = jnp.array([0.3, -1.0]), jnp.array([0.5, 2.0])
+    np.testing.assert_allclose(kl_diag_gaussians(mean, std, mean, std), 0.0, atol=1e-7)
+    # KL(N(1, 2²) || N(0, 1)) = log(1/2) + (4 + 1) / 2 - 1/2
+    expected = math.log(0.5) + 2.5 - 0.5
+    assert float(kl_diag_gaussians(jnp.array(1.0), jnp.array(2.0), jnp.array(0.0), jnp.array(1.0))) == pytest.approx(
+        expected, rel=1e-6
+    )
+    # and by Monte Carlo
+    z = 1.0 + 2.0 * jax.random.normal(jax.random.key(0), (200_000,))
+    mc = jnp.mean(gaussian_nll(z, 0.0, 1.0) - gaussian_nll(z, 1.0, 2.0))
+    assert float(mc) == pytest.approx(expected, abs=0.02)
+
+
+def test_violated_constraint_raises_its_multiplier():
+    lam = init_multipliers(1.0, 1.0)
+    kwargs = dict(rec_threshold=-2.0, kl_threshold=0.5, rate=0.1, bounds=(0.01, 100.0))
+    up = update_multipliers(lam, jnp.array(-1.0), jnp.array(0.2), **kwargs)  # rec violated, KL satisfied
+    assert float(up.rec) > 1.0 and float(up.kl) < 1.0
+    assert float(up.rec) == pytest.approx(math.exp(0.1 * 1.0))
+    down = update_multipliers(lam, jnp.array(-3.0), jnp.array(0.9), **kwargs)  # the other way round
+    assert float(down.rec) < 1.0 and float(down.kl) > 1.0
+    for _ in range(200):
+        lam = update_multipliers(lam, jnp.array(10.0), jnp.array(-10.0), **kwargs)
+    assert float(lam.rec) == pytest.approx(100.0) and float(lam.kl) == pytest.approx(0.01)
+
+
+def test_tiny_model_overfits_a_handful_of_trajectories(tmp_path, trajectories):
+    x = trajectories.ee[:4]
+    cfg = TrainConfig(steps=600, eval_every=600, rec_threshold=-6.0, **FAST)
+    untrained = gj.model.init_model(tiny_config(3), space="ee", robot="panda", key=jax.random.key(0))
+    untrained = eqx.tree_at(lambda m: m.normalizer, untrained, gj.model.Normalizer.fit(x))
+    model = train((x, x), space="ee", model_config=tiny_config(3), train_config=cfg, out=tmp_path / "run")
+
+    def one_step_error(m):  # teacher-forced mean prediction error, metres
+        xn = m.normalizer.encode(jnp.asarray(x))
+        z = jax.vmap(m.cvae.posterior)(xn)[0]
+        mean = jax.vmap(m.cvae.teacher_forced)(xn, z)[0]
+        return float(jnp.linalg.norm(m.normalizer.decode(mean) - x[:, 1:-1], axis=-1).mean())
+
+    before, after = one_step_error(untrained), one_step_error(model)
+    assert after < before / 5, (before, after)
+    ar_before = float(reconstruction_errors(untrained, jnp.asarray(x))["recon_err_mean"])
+    ar_after = float(reconstruction_errors(model, jnp.asarray(x))["recon_err_mean"])
+    assert ar_after < ar_before / 2, (ar_before, ar_after)
+
+
+def test_greedy_decoding_reproduces_teacher_forcing_on_its_own_output(trajectories):
+    model = gj.model.init_model(tiny_config(3), space="ee", robot="panda", key=jax.random.key(1))
+    x = jnp.asarray(trajectories.ee[0])
+    z = model.cvae.posterior(x)[0]
+    path = greedy_decode(model.cvae, x[0], x[-1], z, x.shape[0])
+    assert path.shape == x.shape
+    np.testing.assert_array_equal(path[0], x[0])
+    np.testing.assert_array_equal(path[-1], x[-1])
+    mean, _ = model.cvae.teacher_forced(path, z)
+    np.testing.assert_allclose(mean, path[1:-1], atol=1e-5)
+
+
+def test_resume_after_interruption_gives_identical_parameters(tmp_path, trajectories):
+    cfg = TrainConfig(steps=40, eval_every=20, **FAST)
+    split = (None, 4, 4)
+    whole = train(trajectories, space="ee", model_config=tiny_config(3), train_config=cfg, out=tmp_path / "a",
+                  split=split)  # fmt: skip
+
+    def stop(record):
+        if record["step"] == 20:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(trajectories, space="ee", model_config=tiny_config(3), train_config=cfg, out=tmp_path / "b",
+              split=split, on_eval=stop)  # fmt: skip
+    resumed = train(trajectories, space="ee", model_config=tiny_config(3), train_config=cfg, out=tmp_path / "b",
+                    split=split)  # fmt: skip
+    assert eqx.tree_equal(whole, resumed)
+    steps = [json.loads(line)["step"] for line in (tmp_path / "b" / "log.jsonl").read_text().splitlines()]
+    assert steps == [20, 40]
+    a = load_model(tmp_path / "a" / "best.gjm")
+    assert eqx.tree_equal(a, whole)
+    # A checkpoint of other settings is never mixed in.
+    other = TrainConfig(steps=60, eval_every=20, **{**FAST, "learning_rate": 1e-3})
+    with pytest.raises(ValueError, match="other settings"):
+        train(trajectories, space="ee", model_config=tiny_config(3), train_config=other, out=tmp_path / "b",
+              split=split)  # fmt: skip
+
+
+def test_log_holds_the_metrics(tmp_path, trajectories):
+    cfg = TrainConfig(steps=10, eval_every=5, mixup=True, **FAST)
+    train(trajectories, space="joint", model_config=tiny_config(7), train_config=cfg, out=tmp_path / "j",
+          split=(None, 4, 4))  # fmt: skip
+    records = [json.loads(line) for line in (tmp_path / "j" / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [5, 10]
+    for key in ("rec", "kl", "lambda_rec", "lambda_kl", "val_nll", "recon_err_last", "recon_err_mean"):
+        assert all(math.isfinite(r[key]) for r in records), key
+    with pytest.raises(ValueError, match="data have 7 dimensions"):
+        train(trajectories, space="joint", model_config=tiny_config(3), train_config=cfg, out=tmp_path / "k",
+              split=(None, 4, 4))  # fmt: skip
+
+
+def test_cli_train(tmp_path, trajectories):
+    data = trajectories.save(tmp_path / "d.npz")
+    out = tmp_path / "run"
+    args = ["train", "--data", str(data), "--space", "ee", "--config", "tiny", "--out", str(out), "--steps", "6",
+            "--batch-size", "4", "--eval-every", "3", "--train-size", "16", "--val-size", "4", "--test-size", "4",
+            "--quiet"]  # fmt: skip
+    assert main(args) == 0
+    model = load_model(out / "best.gjm")
+    assert model.space == "ee" and model.robot == "panda"
