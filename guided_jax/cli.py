@@ -42,7 +42,8 @@ def _train(args: argparse.Namespace) -> int:
 
     data = Dataset.load(args.data)
     dim = 3 if args.space == "ee" else data.joints.shape[-1]
-    overrides = {k: v for k, v in (("batch_size", args.batch_size), ("eval_every", args.eval_every)) if v}
+    options = ("batch_size", "eval_every", "rec_threshold", "kl_threshold")
+    overrides = {k: getattr(args, k) for k in options if getattr(args, k) is not None}
     config = TrainConfig(steps=args.steps, seed=args.seed, **overrides)
     model = train(
         data, space=args.space, model_config=named_config(args.config, dim), train_config=config, out=args.out,
@@ -82,6 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
     trainer.add_argument("--steps", type=_positive_int, default=20_000, help="total optimisation steps")
     trainer.add_argument("--batch-size", type=_positive_int, default=None, help="default 256 (ee) / 128 (joint)")
     trainer.add_argument("--eval-every", type=_positive_int, default=None, help="steps between evaluations")
+    trainer.add_argument("--rec-threshold", type=float, default=None, help="xi_rec, nats per predicted scalar")
+    trainer.add_argument("--kl-threshold", type=float, default=None, help="xi_kl, nats per latent scalar")
     trainer.add_argument("--train-size", type=_positive_int, default=20_000)
     trainer.add_argument("--val-size", type=_positive_int, default=2_048)
     trainer.add_argument("--test-size", type=_positive_int, default=2_048)

@@ -1,5 +1,7 @@
 """The CVAE: attention against a reference, masks and causality, encoder symmetry, file format."""
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -47,8 +49,10 @@ def test_shapes_of_every_part(model):
     assert len(paper.cvae.decoder.layers) == 10 and paper.cvae.decoder.layers[0].self_attention.attention.heads == 8
 
 
-def test_decoder_is_causal(model):
-    """Changing a future token never changes an earlier prediction."""
+@pytest.mark.parametrize("variant", [{}, {"norm": "pre"}, {"velocity_tokens": True}])
+def test_decoder_is_causal(variant):
+    """Changing a future token never changes an earlier prediction (every block variant)."""
+    model = init_model(dataclasses.replace(tiny_config(3), **variant), space="ee", robot="panda", key=jax.random.key(0))
     dec, z = model.cvae.decoder, jnp.ones((2, 4))
     tokens = jax.random.normal(jax.random.key(3), (12, 3))
     times = jnp.concatenate([jnp.array([11]), jnp.arange(11)])
@@ -123,5 +127,7 @@ def test_config_validation():
         ModelConfig(embed_dim=16, decoder_heads=3)
     with pytest.raises(ValueError, match="num_latents must be a positive integer"):
         ModelConfig(num_latents=0)
+    with pytest.raises(ValueError, match="norm must be 'post' or 'pre'"):
+        ModelConfig(norm="mid")
     with pytest.raises(ValueError, match="unknown model config keys"):
         ModelConfig.from_dict({"embed_dims": 3})

@@ -52,12 +52,17 @@ class LayerNorm(eqx.Module):
 def attend(
     q: Float[Array, "n H dh"], k: Float[Array, "s H dh"], v: Float[Array, "s H dh"], mask: Bool[Array, "n s"] | None
 ) -> Float[Array, "n H dh"]:
-    """Softmax attention of every head at once; ``mask[i, j]`` allows query i to see key j."""
-    scores = jnp.einsum("nhd,shd->hns", q, k) / math.sqrt(q.shape[-1])
+    """Softmax attention of every head at once; ``mask[i, j]`` allows query i to see key j.
+
+    The softmax is normalised after mixing the values: dividing the (n, H, dh) output instead
+    of the (H, n, s) weights saves one pass over the largest tensor (heads are tiny here).
+    """
+    scores = jnp.einsum("nhd,shd->hns", q * (1.0 / math.sqrt(q.shape[-1])), k)
     if mask is not None:
         scores = jnp.where(mask[None], scores, NEG_INF)
-    weights = jax.nn.softmax(scores, axis=-1)
-    return jnp.einsum("hns,shd->nhd", weights, v)
+    weights = jnp.exp(scores - jax.lax.stop_gradient(scores.max(axis=-1, keepdims=True)))
+    total = jnp.swapaxes(weights.sum(axis=-1), 0, 1)[..., None]  # (n, H, 1)
+    return jnp.einsum("hns,shd->nhd", weights, v) / total
 
 
 def reference_attention(q, k, v, mask):
@@ -99,29 +104,44 @@ class MultiHeadAttention(eqx.Module):
 
 
 class ResidualAttention(eqx.Module):
-    """``LayerNorm(h + Attention(h, context))``: RSA, causal RCSA (with a mask) or RCA."""
+    """Residual attention: RSA, causal RCSA (with a mask) or RCA (with a context).
+
+    ``pre_norm=False`` is the paper's block ``LayerNorm(h + Attention(h, context))``;
+    ``pre_norm=True`` is ``h + Attention(LayerNorm(h), context)``, which keeps the scale of the
+    residual stream (see ``ModelConfig.norm``).
+    """
 
     attention: MultiHeadAttention
     norm: LayerNorm
+    pre_norm: bool = eqx.field(static=True)
 
-    def __init__(self, dim: int, heads: int, *, context_dim: int | None = None, key: PRNGKeyArray):
+    def __init__(self, dim: int, heads: int, *, context_dim: int | None = None, pre_norm: bool = False,
+                 key: PRNGKeyArray):  # fmt: skip
         self.attention = MultiHeadAttention(dim, heads, context_dim=context_dim, key=key)
         self.norm = LayerNorm(dim)
+        self.pre_norm = pre_norm
 
     def __call__(self, h, context=None, mask=None):
+        if self.pre_norm:
+            x = self.norm(h)
+            return h + self.attention(x, x if context is None else context, mask)
         return self.norm(h + self.attention(h, context, mask))
 
 
 class ResidualMLP(eqx.Module):
-    """``LayerNorm(h + MLP(h))`` with one hidden layer (GELU)."""
+    """Residual MLP with one hidden layer (GELU); post- or pre-norm as :class:`ResidualAttention`."""
 
     hidden: Dense
     out: Dense
     norm: LayerNorm
+    pre_norm: bool = eqx.field(static=True)
 
-    def __init__(self, dim: int, hidden: int, *, key: PRNGKeyArray):
+    def __init__(self, dim: int, hidden: int, *, pre_norm: bool = False, key: PRNGKeyArray):
         k1, k2 = jax.random.split(key)
         self.hidden, self.out, self.norm = Dense(dim, hidden, key=k1), Dense(hidden, dim, key=k2), LayerNorm(dim)
+        self.pre_norm = pre_norm
 
     def __call__(self, h: Float[Array, "n D"]) -> Float[Array, "n D"]:
+        if self.pre_norm:
+            return h + self.out(jax.nn.gelu(self.hidden(self.norm(h))))
         return self.norm(h + self.out(jax.nn.gelu(self.hidden(h))))

@@ -24,7 +24,11 @@ class ModelConfig:
     decoder_layers: int = 10
     decoder_heads: int = 8
     mlp_ratio: int = 4  # hidden width of every residual MLP is mlp_ratio * D
-    min_std: float = 1e-3  # floor of predicted standard deviations (normalised units)
+    min_std: float = 1e-4  # floor of predicted standard deviations (normalised units)
+    # "post": the paper's blocks LayerNorm(h + f(h)); "pre": h + f(LayerNorm(h)) + a final norm.
+    norm: str = "post"
+    # Decoder tokens also carry x_t - x_{t-1}, and the mean is residual on x_t + (x_t - x_{t-1}).
+    velocity_tokens: bool = False
 
     def __post_init__(self) -> None:
         for name in ("data_dim", "max_horizon", "embed_dim", "encoder_depth", "encoder_heads", "num_latents",
@@ -37,6 +41,8 @@ class ModelConfig:
         for name in ("encoder_heads", "decoder_heads"):
             if self.embed_dim % getattr(self, name):
                 raise ValueError(f"embed_dim ({self.embed_dim}) must be divisible by {name} ({getattr(self, name)})")
+        if self.norm not in ("post", "pre"):
+            raise ValueError(f"norm must be 'post' or 'pre', got {self.norm!r}")
         if not self.min_std > 0:
             raise ValueError(f"min_std must be positive, got {self.min_std}")
 

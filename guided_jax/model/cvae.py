@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
-from guided_jax.model.attention import Dense, ResidualAttention, ResidualMLP
+from guided_jax.model.attention import Dense, LayerNorm, ResidualAttention, ResidualMLP
 from guided_jax.model.config import ModelConfig
 
 
@@ -66,6 +66,7 @@ class PerceiverEncoder(eqx.Module):
     shared: ResidualAttention
     shared_mlp: ResidualMLP
     head: GaussianHead
+    final_norm: LayerNorm | None
     depth: int = eqx.field(static=True)
 
     def __init__(self, config: ModelConfig, *, key: PRNGKeyArray):
@@ -73,10 +74,12 @@ class PerceiverEncoder(eqx.Module):
         D, hidden = config.embed_dim, config.mlp_ratio * config.embed_dim
         self.embed = Embedding(config.data_dim, D, config.max_horizon, key=keys[0])
         self.latents = 0.02 * jax.random.normal(keys[1], (config.num_latents, D))
-        self.cross = ResidualAttention(D, config.encoder_heads, key=keys[2])
-        self.cross_mlp = ResidualMLP(D, hidden, key=keys[3])
-        self.shared = ResidualAttention(D, config.encoder_heads, key=keys[4])
-        self.shared_mlp = ResidualMLP(D, hidden, key=keys[5])
+        pre = config.norm == "pre"
+        self.cross = ResidualAttention(D, config.encoder_heads, pre_norm=pre, key=keys[2])
+        self.cross_mlp = ResidualMLP(D, hidden, pre_norm=pre, key=keys[3])
+        self.shared = ResidualAttention(D, config.encoder_heads, pre_norm=pre, key=keys[4])
+        self.shared_mlp = ResidualMLP(D, hidden, pre_norm=pre, key=keys[5])
+        self.final_norm = LayerNorm(D) if pre else None
         self.head = GaussianHead(D, config.latent_dim, 1e-4, key=keys[6])
         self.depth = config.encoder_depth
 
@@ -89,7 +92,7 @@ class PerceiverEncoder(eqx.Module):
         h = self.cross_mlp(self.cross(self.latents, inputs, mask))
         for _ in range(self.depth):  # one block, applied L times (shared weights)
             h = self.shared_mlp(self.shared(h))
-        return self.head(h)
+        return self.head(h if self.final_norm is None else self.final_norm(h))
 
 
 class DecoderLayer(eqx.Module):
@@ -101,10 +104,10 @@ class DecoderLayer(eqx.Module):
 
     def __init__(self, config: ModelConfig, *, key: PRNGKeyArray):
         k1, k2, k3 = jax.random.split(key, 3)
-        D = config.embed_dim
-        self.self_attention = ResidualAttention(D, config.decoder_heads, key=k1)
-        self.cross_attention = ResidualAttention(D, config.decoder_heads, key=k2)
-        self.mlp = ResidualMLP(D, config.mlp_ratio * D, key=k3)
+        D, pre = config.embed_dim, config.norm == "pre"
+        self.self_attention = ResidualAttention(D, config.decoder_heads, pre_norm=pre, key=k1)
+        self.cross_attention = ResidualAttention(D, config.decoder_heads, pre_norm=pre, key=k2)
+        self.mlp = ResidualMLP(D, config.mlp_ratio * D, pre_norm=pre, key=k3)
 
     def __call__(self, h, z_context, causal_mask):
         return self.mlp(self.cross_attention(self.self_attention(h, None, causal_mask), z_context))
@@ -117,27 +120,38 @@ class Decoder(eqx.Module):
     latent_in: Dense  # z_k (m,) -> (D,): the keys/values the decoder cross-attends to
     layers: tuple[DecoderLayer, ...]
     head: GaussianHead
+    final_norm: LayerNorm | None
+    velocity_tokens: bool = eqx.field(static=True)
 
     def __init__(self, config: ModelConfig, *, key: PRNGKeyArray):
         keys = jax.random.split(key, config.decoder_layers + 3)
         D = config.embed_dim
-        self.embed = Embedding(config.data_dim, D, config.max_horizon, key=keys[0])
+        features = 2 * config.data_dim if config.velocity_tokens else config.data_dim
+        self.embed = Embedding(features, D, config.max_horizon, key=keys[0])
         self.latent_in = Dense(config.latent_dim, D, key=keys[1])
+        self.velocity_tokens = config.velocity_tokens
         self.layers = tuple(DecoderLayer(config, key=k) for k in keys[3:])
         self.head = GaussianHead(D, config.data_dim, config.min_std, key=keys[2])
+        self.final_norm = LayerNorm(D) if config.norm == "pre" else None
 
     def __call__(
         self, tokens: Float[Array, "n d"], times: Int[Array, " n"], z: Float[Array, "K m"]
     ) -> tuple[Float[Array, "n d"], Float[Array, "n d"]]:
         """Predictive mean and std of the sample after each token (full recomputation)."""
         n = tokens.shape[0]
-        h = self.embed(tokens, times)
+        if self.velocity_tokens:
+            # token p >= 2 also carries x_p - x_{p-1}; the goal (p = 0) and x_1 (p = 1) carry 0
+            velocity = jnp.concatenate([jnp.zeros((2, tokens.shape[1])), tokens[2:] - tokens[1:-1]])
+            h = self.embed(jnp.concatenate([tokens, velocity], axis=-1), times)
+        else:
+            velocity = 0.0
+            h = self.embed(tokens, times)
         context = self.latent_in(z)
         causal = jnp.tril(jnp.ones((n, n), dtype=bool))
         for layer in self.layers:
             h = layer(h, context, causal)
-        delta, std = self.head(h)
-        return tokens + delta, std
+        delta, std = self.head(h if self.final_norm is None else self.final_norm(h))
+        return tokens + velocity + delta, std  # with velocity tokens: constant-velocity residual
 
 
 class CVAE(eqx.Module):
