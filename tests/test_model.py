@@ -49,7 +49,7 @@ def test_shapes_of_every_part(model):
     assert len(paper.cvae.decoder.layers) == 10 and paper.cvae.decoder.layers[0].self_attention.attention.heads == 8
 
 
-@pytest.mark.parametrize("variant", [{}, {"norm": "pre"}, {"velocity_tokens": True}])
+@pytest.mark.parametrize("variant", [{}, {"norm": "pre"}, {"velocity_tokens": True, "goal_offset_tokens": True}])
 def test_decoder_is_causal(variant):
     """Changing a future token never changes an earlier prediction (every block variant)."""
     model = init_model(dataclasses.replace(tiny_config(3), **variant), space="ee", robot="panda", key=jax.random.key(0))

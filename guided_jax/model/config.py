@@ -29,6 +29,8 @@ class ModelConfig:
     norm: str = "post"
     # Decoder tokens also carry x_t - x_{t-1}, and the mean is residual on x_t + (x_t - x_{t-1}).
     velocity_tokens: bool = False
+    # Decoder tokens also carry x_T - x_t, the offset to the goal.
+    goal_offset_tokens: bool = False
 
     def __post_init__(self) -> None:
         for name in ("data_dim", "max_horizon", "embed_dim", "encoder_depth", "encoder_heads", "num_latents",

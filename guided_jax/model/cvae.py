@@ -122,14 +122,16 @@ class Decoder(eqx.Module):
     head: GaussianHead
     final_norm: LayerNorm | None
     velocity_tokens: bool = eqx.field(static=True)
+    goal_offset_tokens: bool = eqx.field(static=True)
 
     def __init__(self, config: ModelConfig, *, key: PRNGKeyArray):
         keys = jax.random.split(key, config.decoder_layers + 3)
         D = config.embed_dim
-        features = 2 * config.data_dim if config.velocity_tokens else config.data_dim
+        features = (1 + config.velocity_tokens + config.goal_offset_tokens) * config.data_dim
         self.embed = Embedding(features, D, config.max_horizon, key=keys[0])
         self.latent_in = Dense(config.latent_dim, D, key=keys[1])
         self.velocity_tokens = config.velocity_tokens
+        self.goal_offset_tokens = config.goal_offset_tokens
         self.layers = tuple(DecoderLayer(config, key=k) for k in keys[3:])
         self.head = GaussianHead(D, config.data_dim, config.min_std, key=keys[2])
         self.final_norm = LayerNorm(D) if config.norm == "pre" else None
@@ -139,13 +141,14 @@ class Decoder(eqx.Module):
     ) -> tuple[Float[Array, "n d"], Float[Array, "n d"]]:
         """Predictive mean and std of the sample after each token (full recomputation)."""
         n = tokens.shape[0]
+        features, velocity = [tokens], 0.0
         if self.velocity_tokens:
             # token p >= 2 also carries x_p - x_{p-1}; the goal (p = 0) and x_1 (p = 1) carry 0
             velocity = jnp.concatenate([jnp.zeros((2, tokens.shape[1])), tokens[2:] - tokens[1:-1]])
-            h = self.embed(jnp.concatenate([tokens, velocity], axis=-1), times)
-        else:
-            velocity = 0.0
-            h = self.embed(tokens, times)
+            features.append(velocity)
+        if self.goal_offset_tokens:
+            features.append(tokens[:1] - tokens)  # x_T - x_p: what is left to go (0 for the goal)
+        h = self.embed(jnp.concatenate(features, axis=-1), times)
         context = self.latent_in(z)
         causal = jnp.tril(jnp.ones((n, n), dtype=bool))
         for layer in self.layers:
