@@ -37,14 +37,20 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=1200)
     parser.add_argument("--episodes", type=int, default=8)
     parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--input-noise", type=float, default=0.0, help="TrainConfig.input_noise")
+    parser.add_argument("--width", type=int, default=16, help="embed_dim (tiny config otherwise)")
+    parser.add_argument("--layers", type=int, default=2, help="decoder layers")
     args = parser.parse_args()
 
     x = gj.generate_dataset("panda", args.episodes, backend="mujoco").ee
     norm, velocity, goal = args.variant.split("+")[0], "+vel" in args.variant, "+goal" in args.variant
-    config = dataclasses.replace(tiny_config(3), norm=norm, velocity_tokens=velocity, goal_offset_tokens=goal)
+    config = dataclasses.replace(tiny_config(3), norm=norm, velocity_tokens=velocity, goal_offset_tokens=goal,
+                                 embed_dim=args.width, decoder_layers=args.layers)  # fmt: skip
     out = tempfile.mkdtemp(prefix="overfit-")
-    cfg = TrainConfig(rec_threshold=-6, steps=args.steps, eval_every=max(args.steps // 4, 1), eval_size=args.episodes,
-                      batch_size=min(args.episodes, 32), learning_rate=args.lr)  # fmt: skip
+    cfg = TrainConfig(
+        rec_threshold=-6, steps=args.steps, eval_every=max(args.steps // 4, 1), eval_size=args.episodes,
+        batch_size=min(args.episodes, 32), learning_rate=args.lr, input_noise=args.input_noise,
+    )  # fmt: skip
     start = time.perf_counter()
     model = train((x, x), space="ee", model_config=config, train_config=cfg, out=out)
     for line in open(f"{out}/log.jsonl"):

@@ -173,6 +173,10 @@ class ReferenceCVAE(eqx.Module):
     config: ModelConfig = eqx.field(static=True)
 
     def __init__(self, config: ModelConfig, *, key: PRNGKeyArray):
+        if config.norm != "post" or config.velocity_tokens or config.goal_offset_tokens:
+            raise ValueError(
+                "the reference implements the paper's blocks and tokens only (norm='post', no extra tokens)"
+            )
         k1, k2, k3 = jax.random.split(key, 3)
         self.posterior_net = RefPerceiverEncoder(config, key=k1)
         self.prior_net = RefPerceiverEncoder(config, key=k2)
@@ -186,9 +190,10 @@ class ReferenceCVAE(eqx.Module):
         times = jnp.stack([jnp.asarray(0), jnp.asarray(horizon) - 1])
         return self.prior_net(jnp.stack([start, goal]), times)
 
-    def teacher_forced(self, x: Float[Array, "T d"], z: Float[Array, "K m"]):
+    def teacher_forced(self, x: Float[Array, "T d"], z: Float[Array, "K m"], inputs: Float[Array, "T d"] | None = None):
         T = x.shape[0]
-        tokens = jnp.concatenate([x[-1:], x[: T - 2]])  # [x_T, x_1, ..., x_T-2]
+        inputs = x if inputs is None else inputs
+        tokens = jnp.concatenate([inputs[-1:], inputs[: T - 2]])  # [x_T, x_1, ..., x_T-2]
         times = jnp.concatenate([jnp.array([T - 1]), jnp.arange(T - 2)])
         mean, std = self.decoder(tokens, times, z)
         return mean[1:], std[1:]

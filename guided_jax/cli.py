@@ -42,7 +42,7 @@ def _train(args: argparse.Namespace) -> int:
 
     data = Dataset.load(args.data)
     dim = 3 if args.space == "ee" else data.joints.shape[-1]
-    options = ("batch_size", "eval_every", "rec_threshold", "kl_threshold")
+    options = ("batch_size", "eval_every", "rec_threshold", "kl_threshold", "input_noise")
     overrides = {k: getattr(args, k) for k in options if getattr(args, k) is not None}
     config = TrainConfig(steps=args.steps, seed=args.seed, **overrides)
     model = train(
@@ -85,6 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
     trainer.add_argument("--eval-every", type=_positive_int, default=None, help="steps between evaluations")
     trainer.add_argument("--rec-threshold", type=float, default=None, help="xi_rec, nats per predicted scalar")
     trainer.add_argument("--kl-threshold", type=float, default=None, help="xi_kl, nats per latent scalar")
+    trainer.add_argument("--input-noise", type=float, default=None, help="std of decoder-input noise (normalised)")
     trainer.add_argument("--train-size", type=_positive_int, default=20_000)
     trainer.add_argument("--val-size", type=_positive_int, default=2_048)
     trainer.add_argument("--test-size", type=_positive_int, default=2_048)

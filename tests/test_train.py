@@ -14,6 +14,7 @@ from guided_jax.cli import main
 from guided_jax.model import load_model, tiny_config
 from guided_jax.train import (
     TrainConfig,
+    elbo_terms,
     gaussian_nll,
     init_multipliers,
     kl_diag_gaussians,
@@ -82,6 +83,18 @@ def test_tiny_model_overfits_a_handful_of_trajectories(tmp_path, trajectories):
     ar_before = float(reconstruction_errors(untrained, jnp.asarray(x))["recon_err_mean"])
     ar_after = float(reconstruction_errors(model, jnp.asarray(x))["recon_err_mean"])
     assert ar_after < ar_before / 2, (ar_before, ar_after)
+
+
+def test_input_noise_perturbs_only_the_decoder_inputs(trajectories):
+    model = gj.model.init_model(tiny_config(3), space="ee", robot="panda", key=jax.random.key(2))
+    x = model.normalizer.encode(jnp.asarray(trajectories.ee[0]))
+    clean = elbo_terms(model.cvae, x, key=jax.random.key(3))
+    noisy = elbo_terms(model.cvae, x, key=jax.random.key(3), input_noise=0.1)
+    assert float(noisy[1]) == float(clean[1])  # the encoders see clean data: same KL
+    assert float(noisy[0]) != float(clean[0])
+    z = model.cvae.posterior(x)[0]
+    same_inputs = model.cvae.teacher_forced(x, z, inputs=x)[0]
+    np.testing.assert_array_equal(same_inputs, model.cvae.teacher_forced(x, z)[0])
 
 
 def test_greedy_decoding_reproduces_teacher_forcing_on_its_own_output(trajectories):

@@ -1,6 +1,14 @@
 """The transformer CVAE (paper §II-A..C) as Equinox pytrees, its configs and its file format."""
 
-from guided_jax.model.config import CONFIGS, ModelConfig, named_config, paper_config, tiny_config, wide_heads_config
+from guided_jax.model.config import (
+    CONFIGS,
+    ModelConfig,
+    kinematic_config,
+    named_config,
+    paper_config,
+    tiny_config,
+    wide_heads_config,
+)
 from guided_jax.model.cvae import CVAE, Decoder, PerceiverEncoder
 from guided_jax.model.io import ModelFormatError, load_model, read_header, save_model
 from guided_jax.model.trained import SPACES, Normalizer, TrajectoryModel, init_model
@@ -16,6 +24,7 @@ __all__ = [
     "PerceiverEncoder",
     "TrajectoryModel",
     "init_model",
+    "kinematic_config",
     "load_model",
     "named_config",
     "paper_config",

@@ -70,6 +70,12 @@ def wide_heads_config(data_dim: int = 3) -> ModelConfig:
     return ModelConfig(data_dim=data_dim, decoder_heads=2)
 
 
+def kinematic_config(data_dim: int = 3) -> ModelConfig:
+    """The paper's architecture with decoder tokens that also carry velocity and goal offset
+    (measured to decode far more accurately autoregressively; benchmarks/RESULTS.md)."""
+    return ModelConfig(data_dim=data_dim, velocity_tokens=True, goal_offset_tokens=True)
+
+
 def tiny_config(data_dim: int = 3) -> ModelConfig:
     """A small model for tests and quick runs."""
     return ModelConfig(
@@ -78,7 +84,7 @@ def tiny_config(data_dim: int = 3) -> ModelConfig:
     )  # fmt: skip
 
 
-CONFIGS = {"paper": paper_config, "wide": wide_heads_config, "tiny": tiny_config}
+CONFIGS = {"paper": paper_config, "wide": wide_heads_config, "kinematic": kinematic_config, "tiny": tiny_config}
 
 
 def named_config(name: str, data_dim: int) -> ModelConfig:

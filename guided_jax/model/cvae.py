@@ -181,10 +181,12 @@ class CVAE(eqx.Module):
         times = jnp.stack([jnp.asarray(0), jnp.asarray(horizon) - 1])
         return self.prior_net(jnp.stack([start, goal]), times)
 
-    def teacher_forced(self, x: Float[Array, "T d"], z: Float[Array, "K m"]):
-        """Predictions of ``x_2 .. x_T-1`` (mean, std: (T-2, d)) from the true prefix."""
+    def teacher_forced(self, x: Float[Array, "T d"], z: Float[Array, "K m"], inputs: Float[Array, "T d"] | None = None):
+        """Predictions of ``x_2 .. x_T-1`` (mean, std: (T-2, d)) from the prefix ``inputs``
+        (default: the true ``x``; training may pass a perturbed copy)."""
         T = x.shape[0]
-        tokens = jnp.concatenate([x[-1:], x[: T - 2]])  # [x_T, x_1, ..., x_T-2]
+        inputs = x if inputs is None else inputs
+        tokens = jnp.concatenate([inputs[-1:], inputs[: T - 2]])  # [x_T, x_1, ..., x_T-2]
         times = jnp.concatenate([jnp.array([T - 1]), jnp.arange(T - 2)])
         mean, std = self.decoder(tokens, times, z)
         return mean[1:], std[1:]

@@ -47,6 +47,7 @@ class TrainConfig:
     multiplier_bounds: tuple[float, float] = (1e-2, 1e2)
     mixup: bool | None = None  # on for joint data
     mixup_alpha: float = 0.4
+    input_noise: float = 0.0  # std of the perturbation of decoder inputs (normalised units)
     eval_every: int = 500
     eval_size: int = 256  # validation trajectories decoded autoregressively for the error
     seed: int = 0
@@ -102,7 +103,7 @@ def make_train_step(cfg: TrainConfig, train_x: jax.Array):
 
     def loss_fn(cvae, lam, x, key):
         keys = jax.random.split(key, x.shape[0])
-        rec, kl = jax.vmap(lambda xi, ki: elbo_terms(cvae, xi, key=ki))(x, keys)
+        rec, kl = jax.vmap(lambda xi, ki: elbo_terms(cvae, xi, key=ki, input_noise=cfg.input_noise))(x, keys)
         rec, kl = rec.mean(), kl.mean()
         c = cvae.config
         n_rec, n_kl = (x.shape[1] - 2) * c.data_dim, c.num_latents * c.latent_dim

@@ -24,16 +24,26 @@ def kl_diag_gaussians(mean_q, std_q, mean_p, std_p) -> Float[Array, "..."]:
     return 0.5 * (var_ratio + jnp.square((mean_q - mean_p) / std_p) - 1.0 - jnp.log(var_ratio))
 
 
-def elbo_terms(cvae: CVAE, x: Float[Array, "T d"], *, key: PRNGKeyArray) -> tuple[Array, Array]:
+def elbo_terms(
+    cvae: CVAE, x: Float[Array, "T d"], *, key: PRNGKeyArray, input_noise: float = 0.0
+) -> tuple[Array, Array]:
     """Reconstruction NLL of ``x_2..x_T-1`` and KL(q || p) for one normalised trajectory.
 
     Both are means per element (per predicted scalar; per latent scalar), so that thresholds
     do not depend on T, d, K or m; multiply by the element counts for the totals.
+    ``input_noise`` (normalised units) perturbs the decoder's input samples ``x_2..x_T-2``
+    (not its targets, the endpoints or the encoders), so it learns to steer back onto the data
+    after its own errors, as it must when decoding autoregressively.
     """
+    k_z, k_noise = jax.random.split(key)
     mean_q, std_q = cvae.posterior(x)
     mean_p, std_p = cvae.prior(x[0], x[-1], x.shape[0])
-    z = mean_q + std_q * jax.random.normal(key, mean_q.shape)
-    mean_x, std_x = cvae.teacher_forced(x, z)
+    z = mean_q + std_q * jax.random.normal(k_z, mean_q.shape)
+    inputs = x
+    if input_noise:
+        noise = input_noise * jax.random.normal(k_noise, x.shape)
+        inputs = x + noise.at[0].set(0.0).at[-1].set(0.0)
+    mean_x, std_x = cvae.teacher_forced(x, z, inputs=inputs)
     rec = gaussian_nll(x[1:-1], mean_x, std_x).mean()
     kl = kl_diag_gaussians(mean_q, std_q, mean_p, std_p).mean()
     return rec, kl
