@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from guided_jax.decode.cache import mean_path
 from guided_jax.model.cvae import CVAE
 from guided_jax.model.trained import TrajectoryModel
 from guided_jax.train.losses import elbo_terms
@@ -48,7 +49,7 @@ def reconstruction_errors(model: TrajectoryModel, x_phys: Float[Array, "B T d"])
 
     def one(xi):
         z, _ = cvae.posterior(xi)
-        return norm.decode(greedy_decode(cvae, xi[0], xi[-1], z, xi.shape[0]))
+        return norm.decode(mean_path(cvae.decoder, z, xi[0], xi[-1], xi.shape[0]))  # KV-cached
 
     recon = jax.vmap(one)(x)
     err = recon - x_phys

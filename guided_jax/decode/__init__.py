@@ -1,0 +1,5 @@
+"""Guided decoding (paper §II-D/E): KV-cached sampling first; constraints and search follow."""
+
+from guided_jax.decode.cache import DecoderCache, decode_step, init_cache, mean_path
+
+__all__ = ["DecoderCache", "decode_step", "init_cache", "mean_path"]

@@ -1,0 +1,61 @@
+"""KV-cached decoding equals the decoder's full recomputation."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from guided_jax.decode import decode_step, init_cache, mean_path
+from guided_jax.model import init_model, tiny_config
+from guided_jax.train.evaluate import greedy_decode
+
+VARIANTS = [{}, {"norm": "pre"}, {"velocity_tokens": True, "goal_offset_tokens": True}]
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_cached_steps_equal_full_recomputation(variant):
+    config = dataclasses.replace(tiny_config(3), **variant)
+    cvae = init_model(config, space="ee", robot="panda", key=jax.random.key(0)).cvae
+    horizon = 12
+    x = jnp.cumsum(0.3 * jax.random.normal(jax.random.key(1), (horizon, 3)), axis=0)
+    z = jax.random.normal(jax.random.key(2), (config.num_latents, config.latent_dim))
+    tokens = jnp.concatenate([x[-1:], x[:-1]])  # [x_T, x_1, ..., x_T-1]
+    times = jnp.concatenate([jnp.array([horizon - 1]), jnp.arange(horizon - 1)])
+    full_mean, full_std = cvae.decoder(tokens, times, z)
+
+    cache, mean, std = jax.jit(init_cache, static_argnums=5)(cvae.decoder, z, x[0], x[-1], horizon, 16)
+    step = jax.jit(decode_step)
+    means, stds = [mean], [std]
+    for p in range(2, horizon):  # position p holds x_p (1-based) = x[p - 1]
+        cache, mean, std = step(cvae.decoder, cache, x[p - 1])
+        means.append(mean)
+        stds.append(std)
+    np.testing.assert_allclose(np.stack(means), full_mean[1:], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.stack(stds), full_std[1:], rtol=1e-5, atol=1e-6)
+    assert int(cache.length) == horizon
+
+
+def test_cached_greedy_rollout_equals_recomputing_rollout():
+    cvae = init_model(tiny_config(3), space="ee", robot="panda", key=jax.random.key(3)).cvae
+    start, goal, horizon = jnp.zeros(3), jnp.ones(3), 10
+    z = jax.random.normal(jax.random.key(4), (2, 4))
+    reference = greedy_decode(cvae, start, goal, z, horizon)
+    cache, mean, _ = init_cache(cvae.decoder, z, start, goal, horizon, horizon)
+    path = [start, mean]
+    for _ in range(horizon - 3):
+        cache, mean, _ = decode_step(cvae.decoder, cache, path[-1])
+        path.append(mean)
+    path.append(goal)
+    np.testing.assert_allclose(np.stack(path), reference, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_scanned_mean_path_equals_greedy_recomputation(variant):
+    config = dataclasses.replace(tiny_config(3), **variant)
+    cvae = init_model(config, space="ee", robot="panda", key=jax.random.key(5)).cvae
+    z = jax.random.normal(jax.random.key(6), (2, 4))
+    start, goal = jnp.array([0.1, -0.2, 0.3]), jnp.array([1.0, 0.5, -0.5])
+    fast = jax.jit(mean_path, static_argnums=4)(cvae.decoder, z, start, goal, 14)
+    np.testing.assert_allclose(fast, greedy_decode(cvae, start, goal, z, 14), rtol=1e-5, atol=1e-5)
