@@ -25,7 +25,7 @@ def _datagen(args: argparse.Namespace) -> int:
     robot = load_robot(args.robot, ee_site=args.ee_site)
     data = generate_dataset(
         robot, args.episodes, seed=args.seed, backend=args.backend, out=args.out,
-        threads=args.threads, progress=not args.quiet,
+        threads=args.threads, chunk_size=args.chunk_size, progress=not args.quiet,
     )  # fmt: skip
     meta = data.metadata
     print(
@@ -70,6 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
     datagen.add_argument("--backend", choices=BACKENDS, default="auto", help="auto: MJX on a GPU, MuJoCo C on CPU")
     datagen.add_argument("--seed", type=int, default=0)
     datagen.add_argument("--threads", type=_positive_int, default=None, help="MuJoCo C threads (default: all cores)")
+    datagen.add_argument("--chunk-size", type=_positive_int, default=4096,
+                         help="episodes per chunk (one MJX call; the unit of resumption)")  # fmt: skip
     datagen.add_argument("--quiet", action="store_true", help="no progress bar")
     datagen.set_defaults(run=_datagen)
 

@@ -38,11 +38,14 @@ def resolve_backend(backend: str) -> str:
     return backend
 
 
-def make_simulator(backend: str, model: mujoco.MjModel, config: EpisodeConfig, threads: int | None = None):
+def make_simulator(
+    backend: str, model: mujoco.MjModel, config: EpisodeConfig, threads: int | None = None, batch: int = CHUNK
+):
+    """The backend's simulator; MJX compiles one call of ``batch`` episodes."""
     if backend == "mjx":
         from guided_jax.data.backend_mjx import MjxSimulator
 
-        return MjxSimulator(model, config)
+        return MjxSimulator(model, config, batch=batch)
     from guided_jax.data.backend_mujoco import MujocoSimulator
 
     return MujocoSimulator(model, config, threads=threads)
@@ -136,6 +139,8 @@ def generate_dataset(
     kept in ``<out>.partial/`` and an interrupted call resumes from them; the final file is
     written atomically and is the same, byte for byte, as that of an uninterrupted call.
     ``on_chunk(i)`` is called after chunk ``i`` is finished (a hook for progress and tests).
+    ``chunk_size`` episodes are simulated at a time; MJX runs each chunk as one compiled call
+    (on an H100, 16,384 per call ran 1.9x faster than 4,096: benchmarks/RESULTS.md).
     """
     if isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
@@ -170,7 +175,7 @@ def generate_dataset(
         while total < episodes:
             chunk = store.load(index) if store else None
             if chunk is None:
-                simulator = simulator or make_simulator(backend, model, config, threads)
+                simulator = simulator or make_simulator(backend, model, config, threads, batch=chunk_size)
                 ids = np.arange(index * chunk_size, (index + 1) * chunk_size)
                 qpos, qvel_max = simulator.simulate(sample_episodes(robot, config, seed, ids))
                 stable = stable_mask(qpos, qvel_max, robot, config)
