@@ -122,6 +122,17 @@ def test_damaged_or_mismatched_files_raise(tmp_path, model):
         load_model(tmp_path / "wrong.gjm")
 
 
+def test_named_configs():
+    from guided_jax.model import named_config
+
+    assert named_config("paper", 7) == paper_config(7)
+    kinematic = named_config("kinematic", 3)
+    assert kinematic.velocity_tokens and kinematic.goal_offset_tokens and kinematic.decoder_layers == 10
+    assert named_config("wide", 3).decoder_heads == 2
+    with pytest.raises(ValueError, match="config must be one of paper, wide, kinematic, tiny"):
+        named_config("huge", 3)
+
+
 def test_config_validation():
     with pytest.raises(ValueError, match="divisible by decoder_heads"):
         ModelConfig(embed_dim=16, decoder_heads=3)
