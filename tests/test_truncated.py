@@ -1,0 +1,53 @@
+"""Exact truncated-Gaussian sampling: inside its interval, with the truncated-normal moments."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from guided_jax.decode.truncated import standard_truncated_normal, truncated_normal, truncated_normal_mean
+
+INF = np.inf
+CASES = [  # standardised bounds: central, one-sided, narrow, far tails on both sides
+    (-1.0, 1.0), (0.5, 2.0), (-INF, -1.0), (1.5, INF), (1.0, 1.01), (8.0, 9.0), (-30.0, -29.0),
+    (20.0, INF), (-INF, -12.0), (-INF, INF), (-0.2, 40.0),
+]  # fmt: skip
+
+
+def _numeric_moments(a, b):
+    lo, hi = max(a, -60.0), min(b, 60.0)
+    x = np.linspace(lo, hi, 400_001)
+    logw = -0.5 * x**2
+    w = np.exp(logw - logw.max())
+    mean = np.trapezoid(x * w, x) / np.trapezoid(w, x)
+    var = np.trapezoid((x - mean) ** 2 * w, x) / np.trapezoid(w, x)
+    return mean, var
+
+
+@pytest.mark.parametrize("a,b", CASES)
+def test_mean_formula_matches_numerical_integration(a, b):
+    mean = truncated_normal_mean(jnp.float32(0), jnp.float32(1), jnp.float32(a), jnp.float32(b))
+    ref_mean, _ = _numeric_moments(a, b)
+    assert float(mean) == pytest.approx(ref_mean, abs=1e-4 * max(1.0, abs(ref_mean)))
+
+
+@pytest.mark.parametrize("a,b", CASES)
+def test_samples_stay_inside_and_match_moments(a, b):
+    n = 100_000
+    lower, upper = jnp.full(n, a, jnp.float32), jnp.full(n, b, jnp.float32)
+    x = np.asarray(jax.jit(standard_truncated_normal)(jax.random.key(0), lower, upper))
+    assert np.isfinite(x).all()
+    assert (x >= a).all() and (x <= b).all()
+    mean, var = _numeric_moments(a, b)  # float64 integration of the truncated density
+    assert abs(x.mean() - mean) < 5 * np.sqrt(var / n) + 1e-5 * max(1.0, abs(mean))
+    assert x.var() == pytest.approx(var, rel=0.05)
+
+
+def test_scaled_and_shifted_per_dimension():
+    mean, std = jnp.array([0.0, 5.0, -2.0]), jnp.array([1.0, 0.1, 3.0])
+    lower, upper = jnp.array([-0.5, 5.5, -INF]), jnp.array([0.5, INF, -10.0])
+    keys = jax.random.split(jax.random.key(1), 20_000)
+    x = np.asarray(jax.vmap(lambda k: truncated_normal(k, mean, std, lower, upper))(keys))
+    assert ((x >= np.asarray(lower)) & (x <= np.asarray(upper))).all()
+    expected = truncated_normal_mean(mean, std, lower, upper)
+    np.testing.assert_allclose(x.mean(0), expected, rtol=0.02, atol=0.01)
