@@ -1,10 +1,19 @@
-"""Guided decoding (paper §II-D/E): KV-cached sampling first; constraints and search follow."""
+"""Guided decoding (paper §II-D/E): KV-cached sampling, bounds and via points; beam search and
+streaming follow."""
 
 from guided_jax.decode.cache import DecoderCache, decode_step, init_cache, mean_path
+from guided_jax.decode.constraints import Box, Constraints, ViaPoints
+from guided_jax.decode.generate import GenerateResult, Satisfaction, generate
 from guided_jax.decode.truncated import standard_truncated_normal, truncated_normal, truncated_normal_mean
 
 __all__ = [
+    "Box",
+    "Constraints",
     "DecoderCache",
+    "GenerateResult",
+    "Satisfaction",
+    "ViaPoints",
+    "generate",
     "decode_step",
     "init_cache",
     "mean_path",

@@ -1,0 +1,130 @@
+"""Constraints of guided decoding (paper §II-E) as Equinox pytrees, in physical units.
+
+Every field is an array of fixed shape, so one ``Constraints`` value can be ``jax.vmap``-ed
+over many problems; absent bounds are ±inf and absent via points are masked.
+
+Per generated step the bounds intersect into one interval per dimension (SPEC §3):
+position ``x in [p_lo, p_hi]``, velocity ``(x - x_t) / dt in [v_lo, v_hi]`` and acceleration
+``(x - 2 x_t + x_{t-1}) / dt² in [a_lo, a_hi]`` all bound the next sample x, so the guided
+predictive stays one truncated diagonal Gaussian. Velocity and acceleration bounds are per
+step by default (``dt = 1``, as paper Table I); pass ``dt`` to give them per second.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+VIA_METHODS = ("bridge", "gaussian")
+
+
+def _vector(value, d: int, name: str, fill: float) -> jnp.ndarray:
+    if value is None:
+        return jnp.full((d,), fill, jnp.float32)
+    array = jnp.broadcast_to(jnp.asarray(value, jnp.float32), (d,))
+    return array
+
+
+def _check_interval(lower, upper, name: str) -> None:
+    lo, hi = np.asarray(lower), np.asarray(upper)
+    if np.isnan(lo).any() or np.isnan(hi).any():
+        raise ValueError(f"{name}: bounds contain NaN")
+    if (lo > hi).any():
+        raise ValueError(f"{name}: lower > upper in dimensions {np.flatnonzero(lo > hi).tolist()}")
+
+
+class Box(eqx.Module):
+    """Per-dimension interval ``[lower, upper]``, shape (d,) each; ±inf where unbounded."""
+
+    lower: Float[Array, " d"]
+    upper: Float[Array, " d"]
+
+    @classmethod
+    def make(cls, lower, upper, d: int, name: str) -> "Box":
+        box = cls(_vector(lower, d, name, -np.inf), _vector(upper, d, name, np.inf))
+        _check_interval(box.lower, box.upper, name)
+        return box
+
+    @classmethod
+    def unbounded(cls, d: int) -> "Box":
+        return cls(jnp.full((d,), -jnp.inf), jnp.full((d,), jnp.inf))
+
+
+class ViaPoints(eqx.Module):
+    """Up to V via points: sample indices ``time`` (0-based), ``position`` (V, d), ``sigma`` (V,)
+    in data units, and ``active`` (V,). ``method`` is "bridge" or "gaussian" (paper §II-E)."""
+
+    time: Int[Array, " V"]
+    position: Float[Array, "V d"]
+    sigma: Float[Array, " V"]
+    active: Bool[Array, " V"]
+    method: str = eqx.field(static=True, default="bridge")
+
+
+class Constraints(eqx.Module):
+    """All constraints of one problem; build with :meth:`create`."""
+
+    position: Box
+    velocity: Box  # per step (already multiplied by dt)
+    acceleration: Box  # per step² (already multiplied by dt²)
+    via: ViaPoints
+
+    @classmethod
+    def create(
+        cls,
+        d: int,
+        *,
+        position: tuple | None = None,
+        velocity: tuple | None = None,
+        acceleration: tuple | None = None,
+        dt: float = 1.0,
+        via_times=None,
+        via_positions=None,
+        via_sigma=0.01,
+        via_method: str = "bridge",
+        max_via: int | None = None,
+    ) -> "Constraints":
+        """Bounds as ``(lower, upper)`` pairs (scalars or (d,) arrays, physical units; per
+        second when ``dt`` is given), via points as sample indices and (V, d) positions."""
+        if not dt > 0:
+            raise ValueError(f"dt must be positive, got {dt}")
+        if via_method not in VIA_METHODS:
+            raise ValueError(f"via_method must be one of {', '.join(VIA_METHODS)}; got {via_method!r}")
+        pos = Box.make(*(position or (None, None)), d, "position")
+        vel = Box.make(*(velocity or (None, None)), d, "velocity")
+        acc = Box.make(*(acceleration or (None, None)), d, "acceleration")
+        vel = Box(vel.lower * dt, vel.upper * dt)
+        acc = Box(acc.lower * dt**2, acc.upper * dt**2)
+        times = np.zeros((0,), np.int32) if via_times is None else np.atleast_1d(np.asarray(via_times))
+        positions = np.zeros((0, d), np.float32) if via_positions is None else np.asarray(via_positions, np.float32)
+        positions = positions.reshape(-1, d) if positions.size else positions.reshape(0, d)
+        if len(times) != len(positions):
+            raise ValueError(f"via_times has {len(times)} entries but via_positions has {len(positions)}")
+        if not np.isfinite(positions).all():
+            raise ValueError("via_positions must be finite")
+        if times.size and not np.issubdtype(times.dtype, np.integer):
+            raise ValueError(f"via_times must be integer sample indices, got dtype {times.dtype}")
+        size = max_via if max_via is not None else max(len(times), 1)
+        if len(times) > size:
+            raise ValueError(f"{len(times)} via points exceed max_via={size}")
+        sigma = np.broadcast_to(np.asarray(via_sigma, np.float32), (len(times),))
+        if (sigma <= 0).any():
+            raise ValueError("via_sigma must be positive")
+        pad = size - len(times)
+        via = ViaPoints(
+            time=jnp.asarray(np.concatenate([times, np.zeros(pad, times.dtype)]).astype(np.int32)),
+            position=jnp.asarray(np.concatenate([positions, np.zeros((pad, d), np.float32)])),
+            sigma=jnp.asarray(np.concatenate([sigma, np.ones(pad, np.float32)])),
+            active=jnp.asarray(np.arange(size) < len(times)),
+            method=via_method,
+        )
+        return cls(pos, vel, acc, via)
+
+    def check_horizon(self, horizon: int) -> None:
+        """Via-point times must lie strictly inside the trajectory (1 .. horizon - 2)."""
+        times = np.asarray(self.via.time)[np.asarray(self.via.active)]
+        bad = times[(times < 1) | (times > horizon - 2)]
+        if bad.size:
+            raise ValueError(f"via point times {bad.tolist()} lie outside 1 .. {horizon - 2} (horizon {horizon})")
