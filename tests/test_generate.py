@@ -92,3 +92,30 @@ def test_bad_input_is_reported_before_compilation(model):
         Constraints.create(3, velocity=(0.1, -0.1))
     with pytest.raises(ValueError, match="horizon must be an integer"):
         generate(m, jnp.zeros(3), jnp.zeros(3), key=jax.random.key(0), horizon=500)
+
+
+def test_beam_of_width_one_equals_plain_sampling(model):
+    from guided_jax.decode.beam import beam_generate
+    from guided_jax.decode.generate import latent, plain_generate
+
+    m, data = model
+    start, goal = jnp.asarray(data.ee[6, 0]), jnp.asarray(data.ee[6, -1])
+    cons = Constraints.create(3, velocity=(-0.05, 0.05), via_times=[5], via_positions=[data.ee[6, 5]])
+    z = latent(m, start, goal, jax.random.key(7), jnp.zeros((H, 3)), H, False)
+    plain = plain_generate(m, start, goal, cons, jax.random.key(8), z, 1.5, H)
+    beam = beam_generate(m, start, goal, cons, jax.random.key(8), z, 1.5, None, H, 1)
+    np.testing.assert_allclose(beam.trajectory, plain.trajectory, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(beam.log_prob, plain.log_prob, rtol=1e-5)
+
+
+def test_beam_search_avoids_a_sphere_on_the_path(model):
+    m, data = model
+    start, goal = jnp.asarray(data.ee[0, 0]), jnp.asarray(data.ee[0, -1])
+    free = generate(m, start, goal, key=jax.random.key(9), horizon=H, temperature=2.0)
+    center = free.trajectory[H // 2]  # a sphere right on the unadapted path
+    cons = Constraints.create(3, obstacle_centers=[center], obstacle_radii=[0.05], obstacle_weight=1e4)
+    assert not bool(
+        generate(m, start, goal, cons, key=jax.random.key(9), horizon=H, temperature=2.0).satisfied.obstacles
+    )
+    res = generate(m, start, goal, cons, key=jax.random.key(9), horizon=H, beam_size=8, temperature=2.0)
+    assert bool(res.satisfied.obstacles), float(res.satisfied.worst_obstacle)

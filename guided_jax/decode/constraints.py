@@ -63,6 +63,21 @@ class ViaPoints(eqx.Module):
     method: str = eqx.field(static=True, default="bridge")
 
 
+class SphereObstacles(eqx.Module):
+    """Up to O spheres (end-effector space, m): ``center`` (O, 3), ``radius`` (O,), ``active``
+    (O,), and the penalty weight gamma of the beam-search score (paper §II-E)."""
+
+    center: Float[Array, "O 3"]
+    radius: Float[Array, " O"]
+    active: Bool[Array, " O"]
+    weight: Float[Array, ""]
+
+    def penalty(self, point: Float[Array, " 3"]) -> Float[Array, ""]:
+        """``gamma * sum_o max(radius_o² - |point - center_o|², 0)`` (0 outside every sphere)."""
+        depth = jnp.square(self.radius) - jnp.sum(jnp.square(point - self.center), axis=-1)
+        return self.weight * jnp.sum(jnp.where(self.active, jnp.maximum(depth, 0.0), 0.0))
+
+
 class Constraints(eqx.Module):
     """All constraints of one problem; build with :meth:`create`."""
 
@@ -70,6 +85,7 @@ class Constraints(eqx.Module):
     velocity: Box  # per step (already multiplied by dt)
     acceleration: Box  # per step² (already multiplied by dt²)
     via: ViaPoints
+    obstacles: SphereObstacles
 
     @classmethod
     def create(
@@ -85,6 +101,10 @@ class Constraints(eqx.Module):
         via_sigma=0.01,
         via_method: str = "bridge",
         max_via: int | None = None,
+        obstacle_centers=None,
+        obstacle_radii=None,
+        obstacle_weight: float = 1000.0,
+        max_obstacles: int | None = None,
     ) -> "Constraints":
         """Bounds as ``(lower, upper)`` pairs (scalars or (d,) arrays, physical units; per
         second when ``dt`` is given), via points as sample indices and (V, d) positions."""
@@ -120,7 +140,32 @@ class Constraints(eqx.Module):
             active=jnp.asarray(np.arange(size) < len(times)),
             method=via_method,
         )
-        return cls(pos, vel, acc, via)
+        centers = np.zeros((0, 3), np.float32) if obstacle_centers is None else np.asarray(obstacle_centers, np.float32)
+        centers = centers.reshape(-1, 3) if centers.size else centers.reshape(0, 3)
+        radii = (
+            np.zeros((0,), np.float32)
+            if obstacle_radii is None
+            else np.atleast_1d(np.asarray(obstacle_radii, np.float32))
+        )
+        if len(radii) == 1 and len(centers) > 1:
+            radii = np.repeat(radii, len(centers))
+        if len(radii) != len(centers):
+            raise ValueError(f"obstacle_radii has {len(radii)} entries but obstacle_centers has {len(centers)}")
+        if not (np.isfinite(centers).all() and np.isfinite(radii).all()) or (radii <= 0).any():
+            raise ValueError("obstacle centers must be finite and radii positive")
+        if not obstacle_weight >= 0:
+            raise ValueError(f"obstacle_weight must be non-negative, got {obstacle_weight}")
+        count = max_obstacles if max_obstacles is not None else max(len(centers), 1)
+        if len(centers) > count:
+            raise ValueError(f"{len(centers)} obstacles exceed max_obstacles={count}")
+        gap = count - len(centers)
+        obstacles = SphereObstacles(
+            center=jnp.asarray(np.concatenate([centers, np.zeros((gap, 3), np.float32)])),
+            radius=jnp.asarray(np.concatenate([radii, np.ones(gap, np.float32)])),
+            active=jnp.asarray(np.arange(count) < len(centers)),
+            weight=jnp.float32(obstacle_weight),
+        )
+        return cls(pos, vel, acc, via, obstacles)
 
     def check_horizon(self, horizon: int) -> None:
         """Via-point times must lie strictly inside the trajectory (1 .. horizon - 2)."""

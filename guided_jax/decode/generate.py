@@ -32,11 +32,13 @@ class Satisfaction(NamedTuple):
     velocity: Bool[Array, ""]
     acceleration: Bool[Array, ""]
     via: Bool[Array, ""]
+    obstacles: Bool[Array, ""]  # the end effector stays outside every sphere
     feasible: Bool[Array, ""]  # False if some step's bounds had an empty intersection
     worst_position: Float[Array, ""]
     worst_velocity: Float[Array, ""]
     worst_acceleration: Float[Array, ""]
     worst_via: Float[Array, ""]
+    worst_obstacle: Float[Array, ""]  # deepest penetration of a sphere (m)
 
 
 class GenerateResult(NamedTuple):
@@ -52,6 +54,7 @@ def _normalised(cons: Constraints, mean, scale) -> Constraints:
         velocity=Box(cons.velocity.lower / scale, cons.velocity.upper / scale),
         acceleration=Box(cons.acceleration.lower / scale, cons.acceleration.upper / scale),
         via=eqx.tree_at(lambda v: v.position, via, (via.position - mean) / scale),
+        obstacles=cons.obstacles,
     )
 
 
@@ -96,7 +99,14 @@ def _guided_sample(key, mean, std, x_t, x_prev, j, cons: Constraints, scale, tem
     return x, feasible
 
 
-def _satisfaction(traj, cons: Constraints, tolerance: float = 1e-5) -> Satisfaction:
+def _end_effector(traj, kinematics):
+    """(T, 3) end-effector path: the trajectory itself (ee models) or fk of its joints."""
+    if kinematics is None:
+        return traj
+    return jax.vmap(kinematics)(traj)
+
+
+def _satisfaction(traj, cons: Constraints, kinematics=None, tolerance: float = 1e-5) -> Satisfaction:
     def excess(values, box):
         return jnp.maximum(jnp.maximum(box.lower - values, values - box.upper), 0.0).max()
 
@@ -106,18 +116,29 @@ def _satisfaction(traj, cons: Constraints, tolerance: float = 1e-5) -> Satisfact
     via_error = jnp.where(via.active, jnp.abs(traj[via.time] - via.position).max(-1), 0.0).max(initial=0.0)
     worst = [excess(traj, cons.position), excess(velocity, cons.velocity), excess(accel, cons.acceleration), via_error]
     ok = [w <= tolerance for w in worst[:3]] + [via_error <= tolerance + 1e-6 * jnp.abs(via.position).max(initial=0.0)]
-    return Satisfaction(*ok, jnp.asarray(True), *worst)
+    obs = cons.obstacles
+    ee = _end_effector(traj, kinematics)
+    distance = jnp.linalg.norm(ee[:, None, :] - obs.center[None], axis=-1)  # (T, O)
+    depth = jnp.where(obs.active[None], obs.radius[None] - distance, 0.0).max(initial=0.0)
+    depth = jnp.maximum(depth, 0.0)
+    return Satisfaction(*ok, depth <= 0.0, jnp.asarray(True), *worst, depth)
+
+
+@functools.partial(jax.jit, static_argnames=("horizon", "use_demo"))
+def latent(model: TrajectoryModel, start, goal, key, demo, horizon: int, use_demo: bool):
+    """z (K, m): a prior sample for (start, goal, horizon), or the posterior mean of ``demo``."""
+    norm, cvae = model.normalizer, model.cvae
+    if use_demo:
+        return cvae.posterior(norm.encode(demo))[0]
+    mean, std = cvae.prior(norm.encode(start), norm.encode(goal), horizon)
+    return mean + std * jax.random.normal(key, mean.shape)
 
 
 @functools.partial(jax.jit, static_argnames=("horizon",))
-def _generate(model: TrajectoryModel, start, goal, cons: Constraints, key, demo, use_demo, temperature, horizon: int):
+def plain_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, z, temperature, horizon: int):
+    """Guided sampling without search (the reference beam search of width 1 must equal)."""
     norm, cvae = model.normalizer, model.cvae
     s, g = norm.encode(start), norm.encode(goal)
-    k_z, k_steps = jax.random.split(key)
-    prior_mean, prior_std = cvae.prior(s, g, horizon)
-    prior_z = prior_mean + prior_std * jax.random.normal(k_z, prior_mean.shape)
-    post_mean, _ = cvae.posterior(norm.encode(demo))
-    z = jnp.where(use_demo, post_mean, prior_z)
     ncons = _normalised(cons, norm.mean, norm.scale)
     cache, mean, std = init_cache(cvae.decoder, z, s, g, horizon, horizon)
 
@@ -130,10 +151,10 @@ def _generate(model: TrajectoryModel, start, goal, cons: Constraints, key, demo,
         return (cache, next_mean, next_std, x, x_t), (x, logp, feasible)
 
     steps = jnp.arange(1, horizon - 1)
-    keys = jax.random.split(k_steps, horizon - 2)
+    keys = jax.random.split(key, horizon - 2)
     _, (body, logps, feasible) = jax.lax.scan(step, (cache, mean, std, s, s), (steps, keys))
     traj = norm.decode(jnp.concatenate([s[None], body, g[None]]))
-    sat = _satisfaction(traj, cons)._replace(feasible=feasible.all())
+    sat = _satisfaction(traj, cons)._replace(feasible=feasible.all())  # (ee-space check only)
     # the log-density of physical samples includes the Jacobian of the normalisation
     logp = logps.sum() - (horizon - 2) * jnp.log(norm.scale).sum()
     return GenerateResult(traj, logp, sat)
@@ -147,15 +168,21 @@ def generate(
     *,
     key: PRNGKeyArray,
     demo: Float[Array, "T d"] | None = None,
+    beam_size: int = 1,
     temperature: float = 1.0,
     horizon: int = 64,
 ) -> GenerateResult:
     """One trajectory of ``horizon`` samples from ``start`` to ``goal`` (physical units).
 
     ``demo`` (T, d): imitate a demonstration (latent from its posterior, mean) instead of
-    sampling the prior. Bounds and via points come from ``constraints``. ``jax.vmap`` over
-    start, goal, constraints and key for many problems.
+    sampling the prior. Bounds, via points and obstacles come from ``constraints``; with
+    ``beam_size`` > 1 beam search scores obstacles (on the end effector, through the robot's
+    fk for joint-space models). ``jax.vmap`` over start, goal, constraints and key.
     """
+    from guided_jax.decode.beam import beam_generate
+
+    if not isinstance(beam_size, int) or beam_size < 1:
+        raise ValueError(f"beam_size must be a positive integer, got {beam_size!r}")
     d = model.config.data_dim
     if not isinstance(horizon, int) or not 3 <= horizon <= model.config.max_horizon:
         raise ValueError(f"horizon must be an integer in 3 .. {model.config.max_horizon}, got {horizon!r}")
@@ -175,7 +202,16 @@ def generate(
     if use_demo and jnp.shape(demo) != (horizon, d):
         raise ValueError(f"demo must have shape ({horizon}, {d}), got {jnp.shape(demo)}")
     demo = jnp.zeros((horizon, d)) if demo is None else jnp.asarray(demo, jnp.float32)
-    return _generate(
-        model, jnp.asarray(start, jnp.float32), jnp.asarray(goal, jnp.float32), constraints, key, demo,
-        jnp.asarray(use_demo), jnp.float32(temperature), horizon,
-    )  # fmt: skip
+    start, goal = jnp.asarray(start, jnp.float32), jnp.asarray(goal, jnp.float32)
+    k_z, k_steps = jax.random.split(key)
+    z = latent(model, start, goal, k_z, demo, horizon, use_demo)
+    kinematics = _robot_kinematics(model.robot) if model.space == "joint" else None
+    return beam_generate(model, start, goal, constraints, k_steps, z, jnp.float32(temperature), kinematics,
+                         horizon, beam_size)  # fmt: skip
+
+
+@functools.cache
+def _robot_kinematics(name: str):
+    from guided_jax.robots import load_robot
+
+    return load_robot(name).kinematics

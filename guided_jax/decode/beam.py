@@ -1,0 +1,78 @@
+"""Beam search (paper §II-E) as one batched ``lax.top_k`` per step.
+
+S beams each propose S candidates from their guided (tempered, bounded, via-point) predictive;
+each candidate's total score is its beam's score plus the candidate's log-density under the
+model's predictive, minus the obstacle penalty ``gamma * sum max(delta² - |ee - o|², 0)``.
+The top S of the S × S extensions continue: one ``top_k`` over the flattened axis and one
+gather of every state array (the KV caches included) by the parents' indices. With S = 1 and
+no obstacles it draws exactly what plain sampling draws with the same key (tested).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from guided_jax.decode.cache import decode_step, init_cache
+from guided_jax.decode.constraints import Constraints
+from guided_jax.decode.generate import GenerateResult, _end_effector, _guided_sample, _normalised, _satisfaction
+from guided_jax.model.trained import TrajectoryModel
+from guided_jax.train.losses import gaussian_nll
+
+NEG = -1e30  # score of candidates that must never win (large negative, not -inf: no NaN)
+
+
+@functools.partial(jax.jit, static_argnames=("horizon", "beams"))
+def beam_generate(
+    model: TrajectoryModel, start, goal, cons: Constraints, key, z, temperature, kinematics, horizon: int, beams: int
+) -> GenerateResult:
+    """Beam search from ``start`` to ``goal`` (physical) with latent ``z``; returns the best beam."""
+    norm, decoder, S = model.normalizer, model.cvae.decoder, beams
+    s, g = norm.encode(start), norm.encode(goal)
+    ncons = _normalised(cons, norm.mean, norm.scale)
+    cache, mean, std = init_cache(decoder, z, s, g, horizon, horizon)
+    tile = lambda a: jnp.broadcast_to(a, (S, *jnp.shape(a)))  # noqa: E731
+    cache, mean, std = jax.tree.map(tile, cache), tile(mean), tile(std)
+    x_t = x_prev = tile(s)
+    score, logp = jnp.zeros(S), jnp.zeros(S)
+    body = jnp.zeros((S, horizon - 2, s.shape[0]))
+    feasible = jnp.ones(S, bool)
+
+    def penalty(x):  # x (d,) normalised -> obstacle penalty of the end effector
+        ee = _end_effector(norm.decode(x)[None], kinematics)[0]
+        return cons.obstacles.penalty(ee)
+
+    def step(state, inputs):
+        cache, mean, std, x_t, x_prev, score, logp, body, feasible = state
+        j, k = inputs
+        keys = k[None, None] if S == 1 else jax.random.split(k, S * S).reshape(S, S)
+
+        def propose(key, mean, std, x_t, x_prev):
+            return _guided_sample(key, mean, std, x_t, x_prev, j, ncons, norm.scale, temperature)
+
+        per_beam = jax.vmap(propose, in_axes=(0, None, None, None, None))  # S candidates of one beam
+        cand, cand_ok = jax.vmap(per_beam)(keys, mean, std, x_t, x_prev)  # (S, S, d), (S, S)
+        cand_logp = -gaussian_nll(cand, mean[:, None], std[:, None]).sum(-1)  # (S, S)
+        total = score[:, None] + cand_logp - jax.vmap(jax.vmap(penalty))(cand)
+        first = (j == 1) & (jnp.arange(S) > 0)  # all beams start equal: only beam 0 proposes
+        total = jnp.where(first[:, None], NEG, total).reshape(-1)
+        top_score, index = jax.lax.top_k(total, S)
+        parent = index // S
+        x = cand.reshape(-1, cand.shape[-1])[index]
+        cache = jax.tree.map(lambda a: a[parent], cache)
+        body = body[parent].at[:, j - 1].set(x)
+        logp = logp[parent] + cand_logp.reshape(-1)[index]
+        feasible = feasible[parent] & cand_ok.reshape(-1)[index]
+        cache, mean, std = jax.vmap(decode_step, in_axes=(None, 0, 0))(decoder, cache, x)
+        return (cache, mean, std, x, x_t[parent], top_score, logp, body, feasible), None
+
+    steps = jnp.arange(1, horizon - 1)
+    keys = jax.random.split(key, horizon - 2)
+    state = (cache, mean, std, x_t, x_prev, score, logp, body, feasible)
+    (_, _, _, _, _, score, logp, body, feasible), _ = jax.lax.scan(step, state, (steps, keys))
+    best = jnp.argmax(score)
+    traj = norm.decode(jnp.concatenate([s[None], body[best], g[None]]))
+    sat = _satisfaction(traj, cons, kinematics)._replace(feasible=feasible[best])
+    return GenerateResult(traj, logp[best] - (horizon - 2) * jnp.log(norm.scale).sum(), sat)
