@@ -4,6 +4,7 @@ streaming follow."""
 from guided_jax.decode.cache import DecoderCache, decode_step, init_cache, mean_path
 from guided_jax.decode.constraints import Box, Constraints, ViaPoints
 from guided_jax.decode.generate import GenerateResult, Satisfaction, generate
+from guided_jax.decode.stream import StreamState, stream_init, stream_step
 from guided_jax.decode.truncated import standard_truncated_normal, truncated_normal, truncated_normal_mean
 
 __all__ = [
@@ -12,7 +13,10 @@ __all__ = [
     "DecoderCache",
     "GenerateResult",
     "Satisfaction",
+    "StreamState",
     "ViaPoints",
+    "stream_init",
+    "stream_step",
     "generate",
     "decode_step",
     "init_cache",

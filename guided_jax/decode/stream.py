@@ -1,0 +1,139 @@
+"""Streaming generation for control loops: one setpoint per call.
+
+``state = stream_init(model, start, goal, constraints, key=...)`` then, every control tick,
+``state, setpoint = stream_step(model, state, constraints, observed=None)``. The newest
+setpoint is written into the decoder's cache only at the next call, so a measured position
+passed as ``observed`` replaces it (feedback from the real robot); ``constraints`` may differ
+from call to call (a via point added, an obstacle moved) with the same shapes, so nothing is
+recompiled. A setpoint, once sent, is committed: the beams cannot revise it later as offline
+beam search does (``beam.py``). So each tick every beam continues from the committed history,
+and ``beam_size`` S means S candidates drawn from it, scored as in beam search (log-density
+minus obstacle penalty), the best one sent.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+
+from guided_jax.decode.beam import NEG
+from guided_jax.decode.cache import DecoderCache, decode_step, init_cache
+from guided_jax.decode.constraints import Constraints
+from guided_jax.decode.generate import _end_effector, _guided_sample, _normalised, _robot_kinematics, latent
+from guided_jax.model.trained import TrajectoryModel
+from guided_jax.train.losses import gaussian_nll
+
+
+class StreamState(NamedTuple):
+    """Decoding state of S beams (normalised units); ``pending`` is not yet in the caches."""
+
+    cache: DecoderCache  # leaves stacked over beams (S, ...)
+    pending: Float[Array, "S d"]  # the last setpoint of each beam, written at the next step
+    previous: Float[Array, "S d"]  # the sample before it (for acceleration bounds)
+    score: Float[Array, " S"]
+    step: Int[Array, ""]  # 0-based index of the next sample to generate (1 after init)
+    step_keys: PRNGKeyArray  # (horizon - 2,) one key per generated sample, as generate() uses them
+    goal: Float[Array, " d"]
+    temperature: Float[Array, ""]
+    feasible: Bool[Array, ""]
+
+
+def stream_init(
+    model: TrajectoryModel,
+    start,
+    goal,
+    constraints: Constraints | None = None,
+    *,
+    key: PRNGKeyArray,
+    demo=None,
+    beam_size: int = 1,
+    temperature: float = 1.0,
+    horizon: int = 64,
+) -> StreamState:
+    """Start streaming a trajectory of ``horizon`` samples from ``start`` to ``goal`` (physical)."""
+    del constraints  # constraints are given per step; accepted here for a symmetric API
+    if not isinstance(beam_size, int) or beam_size < 1:
+        raise ValueError(f"beam_size must be a positive integer, got {beam_size!r}")
+    d = model.config.data_dim
+    for name, value in (("start", start), ("goal", goal)):
+        if jnp.shape(value) != (d,):
+            raise ValueError(f"{name} must have shape ({d},), got {jnp.shape(value)}")
+    use_demo = demo is not None
+    demo = jnp.zeros((horizon, d)) if demo is None else jnp.asarray(demo, jnp.float32)
+    k_z, k_rest = jax.random.split(key)
+    start, goal = jnp.asarray(start, jnp.float32), jnp.asarray(goal, jnp.float32)
+    z = latent(model, start, goal, k_z, demo, horizon, use_demo)
+    return _init(model, start, goal, z, k_rest, jnp.float32(temperature), horizon, beam_size)
+
+
+@functools.partial(jax.jit, static_argnames=("horizon", "beams"))
+def _init(model, start, goal, z, key, temperature, horizon: int, beams: int) -> StreamState:
+    norm, decoder = model.normalizer, model.cvae.decoder
+    s, g = norm.encode(start), norm.encode(goal)
+    cache, _, _ = init_cache(decoder, z, s, g, horizon, horizon)
+    # init_cache wrote goal and start; roll the start back to "pending" by resetting length
+    cache = cache._replace(length=jnp.asarray(1), previous=g)
+    tile = lambda a: jnp.broadcast_to(a, (beams, *jnp.shape(a)))  # noqa: E731
+    return StreamState(
+        cache=jax.tree.map(tile, cache), pending=tile(s), previous=tile(s), score=jnp.zeros(beams),
+        step=jnp.asarray(1), step_keys=jax.random.split(key, horizon - 2), goal=g, temperature=temperature,
+        feasible=jnp.asarray(True),
+    )  # fmt: skip
+
+
+def stream_step(
+    model: TrajectoryModel, state: StreamState, constraints: Constraints | None = None, observed=None
+) -> tuple[StreamState, Float[Array, " d"]]:
+    """The next setpoint (physical units) of the best beam. ``observed`` (d,), physical: the
+    measured position that replaces the previous setpoint. After the last sample the goal is
+    returned."""
+    d = model.config.data_dim
+    constraints = constraints if constraints is not None else Constraints.create(d)
+    use_observed = observed is not None
+    observed = jnp.zeros(d, jnp.float32) if observed is None else jnp.asarray(observed, jnp.float32)
+    if observed.shape != (d,):
+        raise ValueError(f"observed must have shape ({d},), got {observed.shape}")
+    kinematics = _robot_kinematics(model.robot) if model.space == "joint" else None
+    return _step(model, state, constraints, observed, jnp.asarray(use_observed), kinematics)
+
+
+@jax.jit
+def _step(model, state: StreamState, cons: Constraints, observed, use_observed, kinematics):
+    norm, decoder = model.normalizer, model.cvae.decoder
+    S = state.pending.shape[0]
+    horizon = state.cache.keys.shape[2]  # (S, L, capacity, H, dh): capacity = horizon
+    ncons = _normalised(cons, norm.mean, norm.scale)
+    token = jnp.where(use_observed, norm.encode(observed)[None], state.pending)
+    cache, mean, std = jax.vmap(decode_step, in_axes=(None, 0, 0))(decoder, state.cache, token)
+    j = state.step  # 0-based index of the sample to generate (x_t = token at index j - 1)
+    k = state.step_keys[jnp.minimum(j - 1, state.step_keys.shape[0] - 1)]
+    keys = k[None, None] if S == 1 else jax.random.split(k, S * S).reshape(S, S)
+
+    def propose(key, mean, std, x_t, x_prev):
+        return _guided_sample(key, mean, std, x_t, x_prev, j, ncons, norm.scale, state.temperature)
+
+    cand, ok = jax.vmap(jax.vmap(propose, in_axes=(0, None, None, None, None)))(keys, mean, std, token, state.previous)
+    cand_logp = -gaussian_nll(cand, mean[:, None], std[:, None]).sum(-1)
+
+    def penalty(x):
+        return cons.obstacles.penalty(_end_effector(norm.decode(x)[None], kinematics)[0])
+
+    total = state.score[:, None] + cand_logp - jax.vmap(jax.vmap(penalty))(cand)
+    copies = jnp.arange(S) > 0  # every beam holds the committed history: beam 0 proposes for all
+    total = jnp.where(copies[:, None], NEG, total).reshape(-1)
+    best = jnp.argmax(total)  # the first of the top-k, as beam search would rank it
+    x = cand.reshape(-1, cand.shape[-1])[best]
+    tile = lambda a: jnp.broadcast_to(a, (S, *jnp.shape(a)))  # noqa: E731
+    done = j >= horizon - 1
+    new = StreamState(
+        cache=jax.tree.map(lambda a: tile(a[best // S]), cache), pending=tile(x), previous=tile(token[best // S]),
+        score=tile(total[best]), step=j + 1, step_keys=state.step_keys, goal=state.goal,
+        temperature=state.temperature, feasible=state.feasible & ok.reshape(-1)[best],
+    )  # fmt: skip
+    new = jax.tree.map(lambda a, b: jnp.where(done, a, b), state, new)  # past the end: keep state
+    setpoint = jnp.where(done, norm.decode(state.goal), norm.decode(x))
+    return new, setpoint

@@ -1,0 +1,70 @@
+"""Streaming: the same trajectory as generate(), measured feedback, changing constraints."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import guided_jax as gj
+from guided_jax.decode import Constraints, generate, stream_init, stream_step
+from guided_jax.model import Normalizer, init_model, tiny_config
+
+H = 12
+
+
+@pytest.fixture(scope="module")
+def model():
+    data = gj.generate_dataset(
+        "panda", 8, seed=1, backend="mujoco", config=gj.EpisodeConfig(horizon=H, via_steps=(2, 6))
+    )
+    m = init_model(tiny_config(3), space="ee", robot="panda", key=jax.random.key(0))
+    return eqx.tree_at(lambda m: m.normalizer, m, Normalizer.fit(data.ee)), data
+
+
+def _stream(m, start, goal, cons, key, beams=1, observe=None):
+    state = stream_init(m, start, goal, key=key, beam_size=beams, horizon=H)
+    points = [np.asarray(start)]
+    for i in range(H - 1):
+        state, setpoint = stream_step(m, state, cons, observed=None if observe is None else observe(i, points[-1]))
+        points.append(np.asarray(setpoint))
+    return np.stack(points), state
+
+
+@pytest.mark.parametrize("beams", [1, 4])
+def test_stream_reproduces_generate(model, beams):
+    m, data = model
+    start, goal = jnp.asarray(data.ee[0, 0]), jnp.asarray(data.ee[0, -1])
+    cons = Constraints.create(3, velocity=(-0.08, 0.08))
+    streamed, _ = _stream(m, start, goal, cons, jax.random.key(1), beams)
+    whole = generate(m, start, goal, cons, key=jax.random.key(1), horizon=H, beam_size=beams)
+    if beams == 1:  # with beams, the stream commits to the best beam of each step (no hindsight)
+        np.testing.assert_allclose(streamed, whole.trajectory, rtol=1e-5, atol=1e-6)
+    assert np.abs(np.diff(streamed[:-1], axis=0)).max() <= 0.08 + 1e-6
+    np.testing.assert_allclose(streamed[-1], goal)
+
+
+def test_observed_positions_replace_setpoints(model):
+    m, data = model
+    start, goal = jnp.asarray(data.ee[1, 0]), jnp.asarray(data.ee[1, -1])
+    offset = np.array([0.01, 0.0, 0.0], np.float32)
+    streamed, _ = _stream(m, start, goal, None, jax.random.key(2), observe=lambda i, last: last + offset if i else None)
+    free, _ = _stream(m, start, goal, None, jax.random.key(2))
+    assert np.allclose(streamed[1], free[1]) and not np.allclose(streamed[2], free[2])
+
+
+def test_constraints_change_mid_motion_without_recompiling(model):
+    m, data = model
+    start, goal = jnp.asarray(data.ee[2, 0]), jnp.asarray(data.ee[2, -1])
+    loose, tight = Constraints.create(3, velocity=(-1.0, 1.0)), Constraints.create(3, velocity=(-0.01, 0.01))
+    from guided_jax.decode.stream import _step
+
+    state = stream_init(m, start, goal, key=jax.random.key(3), horizon=H)
+    points = []
+    for i in range(6):
+        state, p = stream_step(m, state, loose if i < 3 else tight)
+        points.append(np.asarray(p))
+        if i == 0:
+            compiled = _step._cache_size()
+    assert np.abs(np.diff(points[2:], axis=0)).max() <= 0.01 + 1e-6
+    assert _step._cache_size() == compiled  # new constraint values, same program
