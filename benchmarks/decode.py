@@ -1,0 +1,99 @@
+"""Decoding latency and throughput (paper config, untrained weights; speed does not depend on them).
+
+    python benchmarks/decode.py                  # CPU: every row
+    python benchmarks/decode.py --batch 1024     # also vmapped generate over many goals
+
+Rows: ``stream_step`` per setpoint (beam 1; beam 25 with 3 sphere obstacles); ``generate``
+per whole trajectory (T = 64; beam 1, 5, 25; obstacles with beams > 1); ``naive`` is a
+decoder that recomputes the whole prefix at every step (``train.evaluate.greedy_decode``),
+against the KV-cached mean path (``decode.mean_path``); ``batched`` is vmapped ``generate``
+over ``--batch`` goals. Median of ``--repeat`` timed calls after a compiling warm-up. JSON to
+``--json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from guided_jax.decode import Constraints, generate, mean_path, stream_init, stream_step
+from guided_jax.model import init_model, named_config
+from guided_jax.train.evaluate import greedy_decode
+
+
+def _median_ms(fn, repeat: int) -> float:
+    jax.block_until_ready(fn())
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - start)
+    return 1e3 * float(np.median(times))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", default="paper")
+    parser.add_argument("--repeat", type=int, default=20)
+    parser.add_argument("--batch", type=int, default=0, help="goals for the vmapped row (0: skip)")
+    parser.add_argument("--json", default="benchmarks/out/decode.json")
+    args = parser.parse_args()
+
+    model = init_model(named_config(args.config, 3), space="ee", robot="panda", key=jax.random.key(0))
+    start, goal, H = jnp.array([0.3, -0.2, 0.5]), jnp.array([0.5, 0.3, 0.4]), 64
+    obstacles = Constraints.create(3, obstacle_centers=[[0.4, 0.0, 0.45], [0.45, 0.2, 0.4], [0.35, -0.1, 0.5]],
+                                   obstacle_radii=0.05)  # fmt: skip
+    plain = Constraints.create(3, obstacle_centers=None)
+    rows = []
+
+    def record(name, ms, **extra):
+        rows.append(dict(name=name, ms=ms, **extra))
+        print(f"{name:40s} {ms:10.3f} ms", flush=True)
+
+    for beams, cons in ((1, plain), (25, obstacles)):
+        state = stream_init(model, start, goal, key=jax.random.key(1), beam_size=beams, horizon=H)
+        state, _ = stream_step(model, state, cons)
+        holder = {"state": state}
+
+        def tick(cons=cons, holder=holder):
+            holder["state"], setpoint = stream_step(model, holder["state"], cons)
+            return setpoint
+
+        record(f"stream_step beam {beams}{' + obstacles' if beams > 1 else ''}", _median_ms(tick, args.repeat))
+    for beams in (1, 5, 25):
+        cons = plain if beams == 1 else obstacles
+        ms = _median_ms(lambda b=beams, c=cons: generate(model, start, goal, c, key=jax.random.key(2), beam_size=b,
+                                                          horizon=H).trajectory, max(args.repeat // 4, 3))  # fmt: skip
+        record(f"generate T=64 beam {beams}{' + obstacles' if beams > 1 else ''}", ms)
+    z = jnp.zeros((model.config.num_latents, model.config.latent_dim))
+    s, g = model.normalizer.encode(start), model.normalizer.encode(goal)
+    cached = jax.jit(lambda: mean_path(model.cvae.decoder, z, s, g, H))
+    naive = jax.jit(lambda: greedy_decode(model.cvae, s, g, z, H))
+    t_cached, t_naive = _median_ms(cached, args.repeat), _median_ms(naive, max(args.repeat // 4, 3))
+    record("mean path T=64, KV cache", t_cached)
+    record("mean path T=64, naive full recompute", t_naive, speedup=t_naive / t_cached)
+    print(f"KV cache speed-up over recomputation: {t_naive / t_cached:.1f}x")
+    if args.batch:
+        keys = jax.random.split(jax.random.key(3), args.batch)
+        goals = goal + 0.1 * jax.random.normal(jax.random.key(4), (args.batch, 3))
+        run = jax.jit(jax.vmap(lambda k, gl: generate(model, start, gl, obstacles, key=k, beam_size=25,
+                                                      horizon=H).trajectory))  # fmt: skip
+        ms = _median_ms(lambda: run(keys, goals), 3)
+        record(f"batched generate beam 25, {args.batch} goals", ms, trajectories_per_s=args.batch / ms * 1e3)
+        print(f"  {args.batch / ms * 1e3:.0f} trajectories/s")
+    machine = f"{platform.node()} {platform.machine()}, {os.cpu_count()} cores, {jax.devices()[0]}"
+    os.makedirs(os.path.dirname(args.json) or ".", exist_ok=True)
+    with open(args.json, "w") as f:
+        json.dump({"machine": machine, "jax": jax.__version__, "config": args.config, "rows": rows}, f, indent=1)
+    print(f"machine: {machine}; wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
