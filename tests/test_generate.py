@@ -1,26 +1,20 @@
 """generate(): bounds on every step, via points, vmap over problems, input checks."""
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import untrained_ee_model
 
-import guided_jax as gj
 from guided_jax.decode.constraints import Constraints
 from guided_jax.decode.generate import generate
-from guided_jax.model import Normalizer, init_model, tiny_config
 
 H = 16
 
 
 @pytest.fixture(scope="module")
 def model():
-    data = gj.generate_dataset(
-        "panda", 16, seed=0, backend="mujoco", config=gj.EpisodeConfig(horizon=H, via_steps=(2, 6))
-    )
-    m = init_model(tiny_config(3), space="ee", robot="panda", key=jax.random.key(0))
-    return eqx.tree_at(lambda m: m.normalizer, m, Normalizer.fit(data.ee)), data
+    return untrained_ee_model(16, H, seed=0)
 
 
 def test_velocity_and_acceleration_bounds_hold_on_every_step(model):

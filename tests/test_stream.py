@@ -1,25 +1,19 @@
 """Streaming: the same trajectory as generate(), measured feedback, changing constraints."""
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import untrained_ee_model
 
-import guided_jax as gj
 from guided_jax.decode import Constraints, generate, stream_init, stream_step
-from guided_jax.model import Normalizer, init_model, tiny_config
 
 H = 12
 
 
 @pytest.fixture(scope="module")
 def model():
-    data = gj.generate_dataset(
-        "panda", 8, seed=1, backend="mujoco", config=gj.EpisodeConfig(horizon=H, via_steps=(2, 6))
-    )
-    m = init_model(tiny_config(3), space="ee", robot="panda", key=jax.random.key(0))
-    return eqx.tree_at(lambda m: m.normalizer, m, Normalizer.fit(data.ee)), data
+    return untrained_ee_model(8, H, seed=1)
 
 
 def _stream(m, start, goal, cons, key, beams=1, observe=None):
