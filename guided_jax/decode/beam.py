@@ -24,6 +24,26 @@ from guided_jax.train.losses import gaussian_nll
 NEG = -1e30  # score of candidates that must never win (large negative, not -inf: no NaN)
 
 
+def score_candidates(keys, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics):
+    """R guided candidates for each of B beams and their total scores.
+
+    ``keys`` (B, R); per beam ``mean``/``std``/``x_t``/``x_prev`` (B, d) and ``score`` (B,).
+    Returns candidates (B, R, d), feasibility (B, R), their log-density under the model's
+    predictive (B, R), and beam score + log-density - obstacle penalty (B, R).
+    """
+
+    def propose(key, mean, std, x_t, x_prev):
+        return _guided_sample(key, mean, std, x_t, x_prev, j, ncons, norm.scale, temperature)
+
+    def penalty(x):  # x (d,) normalised -> obstacle penalty of the end effector
+        return cons.obstacles.penalty(_end_effector(norm.decode(x)[None], kinematics)[0])
+
+    per_beam = jax.vmap(propose, in_axes=(0, None, None, None, None))
+    cand, ok = jax.vmap(per_beam)(keys, mean, std, x_t, x_prev)
+    cand_logp = -gaussian_nll(cand, mean[:, None], std[:, None]).sum(-1)
+    return cand, ok, cand_logp, score[:, None] + cand_logp - jax.vmap(jax.vmap(penalty))(cand)
+
+
 @functools.partial(jax.jit, static_argnames=("horizon", "beams"))
 def beam_generate(
     model: TrajectoryModel, start, goal, cons: Constraints, key, z, temperature, kinematics, horizon: int, beams: int
@@ -40,22 +60,13 @@ def beam_generate(
     body = jnp.zeros((S, horizon - 2, s.shape[0]))
     feasible = jnp.ones(S, bool)
 
-    def penalty(x):  # x (d,) normalised -> obstacle penalty of the end effector
-        ee = _end_effector(norm.decode(x)[None], kinematics)[0]
-        return cons.obstacles.penalty(ee)
-
     def step(state, inputs):
         cache, mean, std, x_t, x_prev, score, logp, body, feasible = state
         j, k = inputs
         keys = k[None, None] if S == 1 else jax.random.split(k, S * S).reshape(S, S)
-
-        def propose(key, mean, std, x_t, x_prev):
-            return _guided_sample(key, mean, std, x_t, x_prev, j, ncons, norm.scale, temperature)
-
-        per_beam = jax.vmap(propose, in_axes=(0, None, None, None, None))  # S candidates of one beam
-        cand, cand_ok = jax.vmap(per_beam)(keys, mean, std, x_t, x_prev)  # (S, S, d), (S, S)
-        cand_logp = -gaussian_nll(cand, mean[:, None], std[:, None]).sum(-1)  # (S, S)
-        total = score[:, None] + cand_logp - jax.vmap(jax.vmap(penalty))(cand)
+        cand, cand_ok, cand_logp, total = score_candidates(
+            keys, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics
+        )  # (S, S, d), (S, S), (S, S), (S, S)
         first = (j == 1) & (jnp.arange(S) > 0)  # all beams start equal: only beam 0 proposes
         total = jnp.where(first[:, None], NEG, total).reshape(-1)
         top_score, index = jax.lax.top_k(total, S)

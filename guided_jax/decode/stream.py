@@ -8,38 +8,39 @@ from call to call (a via point added, an obstacle moved) with the same shapes, s
 recompiled. A setpoint, once sent, is committed: the beams cannot revise it later as offline
 beam search does (``beam.py``). So each tick every beam continues from the committed history,
 and ``beam_size`` S means S candidates drawn from it, scored as in beam search (log-density
-minus obstacle penalty), the best one sent.
+minus obstacle penalty), the best one sent. The state holds that one history (no copies per beam).
 """
 
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
-from guided_jax.decode.beam import NEG
+from guided_jax.decode.beam import score_candidates
 from guided_jax.decode.cache import DecoderCache, decode_step, init_cache
 from guided_jax.decode.constraints import Constraints
-from guided_jax.decode.generate import _end_effector, _guided_sample, _normalised, _robot_kinematics, latent
+from guided_jax.decode.generate import _normalised, _robot_kinematics, latent
 from guided_jax.model.trained import TrajectoryModel
-from guided_jax.train.losses import gaussian_nll
 
 
-class StreamState(NamedTuple):
-    """Decoding state of S beams (normalised units); ``pending`` is not yet in the caches."""
+class StreamState(eqx.Module):
+    """Decoding state of the committed history (normalised units); ``pending`` is the last
+    setpoint, not yet in the cache. ``beams`` candidates are scored per tick."""
 
-    cache: DecoderCache  # leaves stacked over beams (S, ...)
-    pending: Float[Array, "S d"]  # the last setpoint of each beam, written at the next step
-    previous: Float[Array, "S d"]  # the sample before it (for acceleration bounds)
-    score: Float[Array, " S"]
+    cache: DecoderCache
+    pending: Float[Array, " d"]
+    previous: Float[Array, " d"]  # the sample before it (for acceleration bounds)
+    score: Float[Array, ""]
     step: Int[Array, ""]  # 0-based index of the next sample to generate (1 after init)
     step_keys: PRNGKeyArray  # (horizon - 2,) one key per generated sample, as generate() uses them
     goal: Float[Array, " d"]
     temperature: Float[Array, ""]
     feasible: Bool[Array, ""]
+    beams: int = eqx.field(static=True)
 
 
 def stream_init(
@@ -77,20 +78,18 @@ def _init(model, start, goal, z, key, temperature, horizon: int, beams: int) -> 
     cache, _, _ = init_cache(decoder, z, s, g, horizon, horizon)
     # init_cache wrote goal and start; roll the start back to "pending" by resetting length
     cache = cache._replace(length=jnp.asarray(1), previous=g)
-    tile = lambda a: jnp.broadcast_to(a, (beams, *jnp.shape(a)))  # noqa: E731
     return StreamState(
-        cache=jax.tree.map(tile, cache), pending=tile(s), previous=tile(s), score=jnp.zeros(beams),
-        step=jnp.asarray(1), step_keys=jax.random.split(key, horizon - 2), goal=g, temperature=temperature,
-        feasible=jnp.asarray(True),
+        cache=cache, pending=s, previous=s, score=jnp.float32(0), step=jnp.asarray(1),
+        step_keys=jax.random.split(key, horizon - 2), goal=g, temperature=temperature,
+        feasible=jnp.asarray(True), beams=beams,
     )  # fmt: skip
 
 
 def stream_step(
     model: TrajectoryModel, state: StreamState, constraints: Constraints | None = None, observed=None
 ) -> tuple[StreamState, Float[Array, " d"]]:
-    """The next setpoint (physical units) of the best beam. ``observed`` (d,), physical: the
-    measured position that replaces the previous setpoint. After the last sample the goal is
-    returned."""
+    """The next setpoint (physical units). ``observed`` (d,), physical: the measured position
+    that replaces the previous setpoint. After the last sample the goal is returned."""
     d = model.config.data_dim
     constraints = constraints if constraints is not None else Constraints.create(d)
     use_observed = observed is not None
@@ -103,36 +102,24 @@ def stream_step(
 
 @jax.jit
 def _step(model, state: StreamState, cons: Constraints, observed, use_observed, kinematics):
-    norm, decoder = model.normalizer, model.cvae.decoder
-    S = state.pending.shape[0]
-    horizon = state.cache.keys.shape[2]  # (S, L, capacity, H, dh): capacity = horizon
+    norm, decoder, R = model.normalizer, model.cvae.decoder, state.beams
+    horizon = state.cache.keys.shape[1]  # (L, capacity, H, dh): capacity = horizon
     ncons = _normalised(cons, norm.mean, norm.scale)
-    token = jnp.where(use_observed, norm.encode(observed)[None], state.pending)
-    cache, mean, std = jax.vmap(decode_step, in_axes=(None, 0, 0))(decoder, state.cache, token)
+    token = jnp.where(use_observed, norm.encode(observed), state.pending)
+    cache, mean, std = decode_step(decoder, state.cache, token)
     j = state.step  # 0-based index of the sample to generate (x_t = token at index j - 1)
     k = state.step_keys[jnp.minimum(j - 1, state.step_keys.shape[0] - 1)]
-    keys = k[None, None] if S == 1 else jax.random.split(k, S * S).reshape(S, S)
-
-    def propose(key, mean, std, x_t, x_prev):
-        return _guided_sample(key, mean, std, x_t, x_prev, j, ncons, norm.scale, state.temperature)
-
-    cand, ok = jax.vmap(jax.vmap(propose, in_axes=(0, None, None, None, None)))(keys, mean, std, token, state.previous)
-    cand_logp = -gaussian_nll(cand, mean[:, None], std[:, None]).sum(-1)
-
-    def penalty(x):
-        return cons.obstacles.penalty(_end_effector(norm.decode(x)[None], kinematics)[0])
-
-    total = state.score[:, None] + cand_logp - jax.vmap(jax.vmap(penalty))(cand)
-    copies = jnp.arange(S) > 0  # every beam holds the committed history: beam 0 proposes for all
-    total = jnp.where(copies[:, None], NEG, total).reshape(-1)
-    best = jnp.argmax(total)  # the first of the top-k, as beam search would rank it
-    x = cand.reshape(-1, cand.shape[-1])[best]
-    tile = lambda a: jnp.broadcast_to(a, (S, *jnp.shape(a)))  # noqa: E731
+    keys = (k[None] if R == 1 else jax.random.split(k, R))[None]  # (1 beam, R candidates)
+    cand, ok, _, total = score_candidates(
+        keys, mean[None], std[None], token[None], state.previous[None], state.score[None], j, ncons, cons, norm,
+        state.temperature, kinematics,
+    )  # fmt: skip
+    best = jnp.argmax(total[0])
+    x = cand[0, best]
     done = j >= horizon - 1
     new = StreamState(
-        cache=jax.tree.map(lambda a: tile(a[best // S]), cache), pending=tile(x), previous=tile(token[best // S]),
-        score=tile(total[best]), step=j + 1, step_keys=state.step_keys, goal=state.goal,
-        temperature=state.temperature, feasible=state.feasible & ok.reshape(-1)[best],
+        cache=cache, pending=x, previous=token, score=total[0, best], step=j + 1, step_keys=state.step_keys,
+        goal=state.goal, temperature=state.temperature, feasible=state.feasible & ok[0, best], beams=R,
     )  # fmt: skip
     new = jax.tree.map(lambda a, b: jnp.where(done, a, b), state, new)  # past the end: keep state
     setpoint = jnp.where(done, norm.decode(state.goal), norm.decode(x))
