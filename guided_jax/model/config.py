@@ -76,6 +76,16 @@ def kinematic_config(data_dim: int = 3) -> ModelConfig:
     return ModelConfig(data_dim=data_dim, velocity_tokens=True, goal_offset_tokens=True)
 
 
+def compact_config(data_dim: int = 3) -> ModelConfig:
+    """The ``kinematic`` tokens on a shorter, wider decoder (width 32, 4 layers of 4 heads x 8):
+    the shipped pretrained models use it, because it trains and decodes ~2.5x faster per step
+    than 10 layers of 8 heads x 2 (benchmarks/RESULTS.md has the comparison)."""
+    return ModelConfig(
+        data_dim=data_dim, embed_dim=32, decoder_layers=4, decoder_heads=4, encoder_heads=4,
+        velocity_tokens=True, goal_offset_tokens=True,
+    )  # fmt: skip
+
+
 def tiny_config(data_dim: int = 3) -> ModelConfig:
     """A small model for tests and quick runs."""
     return ModelConfig(
@@ -84,7 +94,13 @@ def tiny_config(data_dim: int = 3) -> ModelConfig:
     )  # fmt: skip
 
 
-CONFIGS = {"paper": paper_config, "wide": wide_heads_config, "kinematic": kinematic_config, "tiny": tiny_config}
+CONFIGS = {
+    "paper": paper_config,
+    "wide": wide_heads_config,
+    "kinematic": kinematic_config,
+    "compact": compact_config,
+    "tiny": tiny_config,
+}
 
 
 def named_config(name: str, data_dim: int) -> ModelConfig:

@@ -148,12 +148,18 @@ def train(
     split: tuple[int | None, int, int] = (20_000, 2_048, 2_048),
     progress: bool = False,
     on_eval: Callable[[dict[str, Any]], None] | None = None,
+    metadata: dict[str, Any] | None = None,
+    max_seconds: float | None = None,
 ) -> TrajectoryModel:
     """Train a CVAE on ``data`` (a Dataset, split by ``split``; or ``(train, val)`` arrays in
-    physical units, (N, T, d)) and return the best model on validation NLL.
+    physical units, (N, T, d), described by ``metadata``) and return the best model on
+    validation NLL.
 
     A run folder ``out`` with a ``last.ckpt`` of the same settings is resumed; ``steps`` is the
     total to reach. ``on_eval(metrics)`` is called after each evaluation and checkpoint.
+    ``max_seconds`` (wall clock of this call) ends the run early at an evaluation, checkpointed:
+    rerunning resumes it. Batches depend only on (seed, step), so a run cut this way and resumed
+    equals an uninterrupted one.
     """
     cfg = train_config.resolved(space)
     if isinstance(data, Dataset):
@@ -163,7 +169,7 @@ def train(
         extra = {"dataset": data.metadata, "robot": data.robot, "split": list(split)}
     else:
         train_np, val_np = data
-        extra = {}
+        extra = dict(metadata or {})
     if train_np.shape[-1] != model_config.data_dim:
         raise ValueError(f"{space} data have {train_np.shape[-1]} dimensions; model_config.data_dim is "
                          f"{model_config.data_dim}")  # fmt: skip
@@ -223,6 +229,8 @@ def train(
                 bar.set_postfix(rec=f"{record['rec']:.3f}", kl=f"{record['kl']:.3f}", val=f"{val_nll:.1f}")
                 if on_eval:
                     on_eval(record)
+                if max_seconds is not None and time.perf_counter() - started > max_seconds:
+                    break
     finally:
         bar.close()
     from guided_jax.model.io import load_model

@@ -1,0 +1,190 @@
+"""Retrain the shipped pretrained models from scratch, one command each.
+
+    python experiments/pretrained.py train panda-ee          # data (if missing) + training
+    python experiments/pretrained.py install panda-ee        # copy runs/<name>/best.gjm into the package
+    python experiments/pretrained.py card panda-ee           # evaluate the shipped weights, write the card
+
+``train`` simulates the demonstrations it needs into ``--data-dir`` (24,576 episodes per robot,
+seed 0: MJX on a GPU, MuJoCo C on CPU; resumable), then trains into ``--runs/<name>``
+(resumable: rerun the same command). ``card`` evaluates ``guided_jax/pretrained/<name>.gjm`` on
+its test split and writes ``<name>.md`` and ``<name>.json`` beside it, so every figure in a
+model card comes from the shipped weights.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from guided_jax.data import Dataset, generate_dataset  # noqa: E402
+from guided_jax.pretrained import PRETRAINED_DIR  # noqa: E402
+
+EPISODES, SPLIT = 24_576, (20_000, 2_048, 2_048)
+
+
+@dataclasses.dataclass(frozen=True)
+class Recipe:
+    """Which robots a model learns from, is validated and tested on, and how it is trained."""
+
+    train_robots: tuple[str, ...]
+    space: str
+    val_robot: str | None = None  # None: the validation split of the (single) training robot
+    test_robot: str | None = None  # None: the test split of the (single) training robot
+    config: str = "compact"
+    steps: int = 30_000
+    learning_rate: float = 1e-3
+    kl_threshold: float = 2.0
+    rec_threshold: float = -6.0
+    input_noise: float = 0.02
+    note: str = ""
+
+
+# Paper §IV-C: train on iiwa + UR5e + Sawyer end-effector data, validate on Jaco, test on Panda;
+# the single-robot baselines of that experiment use the same validation and test robots.
+_MULTI = dict(space="ee", val_robot="jaco", test_robot="panda")
+RECIPES: dict[str, Recipe] = {
+    "panda-ee": Recipe(("panda",), "ee", note="Panda end-effector positions (m)"),
+    "panda-joint": Recipe(("panda",), "joint", note="Panda joint positions (rad)"),
+    "iiwa-joint": Recipe(("iiwa",), "joint", note="KUKA LBR iiwa joint positions (rad)"),
+    "multi-ee": Recipe(("iiwa", "ur5e", "sawyer"), **_MULTI, note="end-effector positions of three arms (m)"),
+    "iiwa-ee": Recipe(("iiwa",), **_MULTI, note="single-robot baseline of multi-ee"),
+    "ur5e-ee": Recipe(("ur5e",), **_MULTI, note="single-robot baseline of multi-ee"),
+    "sawyer-ee": Recipe(("sawyer",), **_MULTI, note="single-robot baseline of multi-ee"),
+}
+
+
+BACKEND = "auto"  # set by --backend
+
+
+def dataset(robot: str, data_dir: Path, *, progress: bool = True) -> Dataset:
+    """The robot's 24,576 demonstrations (seed 0), simulated once and cached in ``data_dir``."""
+    path = data_dir / f"{robot}.npz"
+    if path.exists():
+        return Dataset.load(path)
+    data_dir.mkdir(parents=True, exist_ok=True)
+    return generate_dataset(robot, EPISODES, seed=0, out=path, progress=progress, backend=BACKEND)
+
+
+def _parse_overrides(pairs: list[str]) -> dict:
+    out = {}
+    for pair in pairs:
+        key, _, text = pair.partition("=")
+        if not _:
+            raise SystemExit(f"--set expects key=value, got {pair!r}")
+        out[key] = json.loads(text)
+    return out
+
+
+def splits(recipe: Recipe, data_dir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """(train, val, test) arrays in physical units for the recipe's space, and their description."""
+    pick = (lambda d: d.ee) if recipe.space == "ee" else (lambda d: d.joints)
+    parts = {robot: dataset(robot, data_dir).split(*SPLIT) for robot in recipe.train_robots}
+    train = np.concatenate([pick(p[0]) for p in parts.values()])
+    own = parts[recipe.train_robots[0]]
+    val = pick(dataset(recipe.val_robot, data_dir).split(*SPLIT)[1]) if recipe.val_robot else pick(own[1])
+    test = pick(dataset(recipe.test_robot, data_dir).split(*SPLIT)[2]) if recipe.test_robot else pick(own[2])
+    checksums = {r: dataset(r, data_dir).checksum() for r in {*recipe.train_robots, recipe.val_robot or "",
+                                                                recipe.test_robot or ""} - {""}}  # fmt: skip
+    meta = {
+        "train_robots": list(recipe.train_robots),
+        "val_robot": recipe.val_robot or recipe.train_robots[0],
+        "test_robot": recipe.test_robot or recipe.train_robots[0],
+        "episodes_per_robot": EPISODES,
+        "split": list(SPLIT),
+        "dataset_sha256": checksums,
+    }
+    return train, val, test, meta
+
+
+def train(name: str, args: argparse.Namespace) -> None:
+    from guided_jax.model import ModelConfig, named_config
+    from guided_jax.train import TrainConfig, train as run_training
+
+    recipe = RECIPES[name]
+    overrides = _parse_overrides(args.set)
+    model_keys = {f.name for f in dataclasses.fields(ModelConfig)}
+    recipe_keys = {f.name for f in dataclasses.fields(Recipe)}
+    unknown = set(overrides) - model_keys - recipe_keys
+    if unknown:
+        raise SystemExit(f"--set: unknown keys {sorted(unknown)}")
+    recipe = dataclasses.replace(recipe, **{k: v for k, v in overrides.items() if k in recipe_keys})
+    model_config = dataclasses.replace(
+        named_config(recipe.config, 3 if recipe.space == "ee" else 7),
+        **{k: v for k, v in overrides.items() if k in model_keys},
+    )
+    run_name = name + (f"-{args.suffix}" if args.suffix else "")
+    train_x, val_x, _, meta = splits(recipe, Path(args.data_dir))
+    cfg = TrainConfig(
+        steps=args.steps or recipe.steps, learning_rate=recipe.learning_rate, kl_threshold=recipe.kl_threshold,
+        rec_threshold=recipe.rec_threshold, input_noise=recipe.input_noise, eval_every=args.eval_every,
+    )  # fmt: skip
+    started = time.perf_counter()
+    run_training(
+        (train_x, val_x), space=recipe.space, model_config=model_config,
+        train_config=cfg, out=Path(args.runs) / run_name, robot="+".join(recipe.train_robots),
+        progress=not args.quiet, metadata={"pretrained": name, "recipe": dataclasses.asdict(recipe), **meta},
+        max_seconds=args.max_minutes * 60 if args.max_minutes else None,
+    )  # fmt: skip
+    print(f"{run_name}: trained for {time.perf_counter() - started:.0f} s into {Path(args.runs) / run_name}")
+
+
+def data(name: str, args: argparse.Namespace) -> None:
+    recipe = RECIPES[name]
+    for robot in {*recipe.train_robots, recipe.val_robot, recipe.test_robot} - {None}:
+        print(f"{robot}: {len(dataset(robot, Path(args.data_dir), progress=not args.quiet))} episodes")
+
+
+def install(name: str, args: argparse.Namespace) -> None:
+    run = Path(args.runs) / name
+    PRETRAINED_DIR.mkdir(exist_ok=True)
+    shutil.copyfile(run / "best.gjm", PRETRAINED_DIR / f"{name}.gjm")
+    shutil.copyfile(run / "log.jsonl", PRETRAINED_DIR / f"{name}.log.jsonl")
+    print(f"installed {run / 'best.gjm'} as {PRETRAINED_DIR / (name + '.gjm')}")
+
+
+def card(name: str, args: argparse.Namespace) -> None:
+    from guided_jax.pretrained import evaluate_pretrained, write_model_card
+
+    recipe = RECIPES[name]
+    _, _, test_x, _ = splits(recipe, Path(args.data_dir))
+    figures = evaluate_pretrained(name, test_x[: args.test_size], seed=0)
+    path = write_model_card(name, recipe, figures)
+    print(json.dumps(figures, indent=1))
+    print(f"wrote {path}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("action", choices=("data", "train", "install", "card"))
+    parser.add_argument("names", nargs="+", choices=tuple(RECIPES) + ("all",))
+    parser.add_argument("--data-dir", default=str(REPO / "data"))
+    parser.add_argument("--runs", default=str(REPO / "runs"))
+    parser.add_argument("--steps", type=int, default=None, help="total steps (default: the recipe's)")
+    parser.add_argument("--max-minutes", type=float, default=None, help="stop (checkpointed) after this long")
+    parser.add_argument("--eval-every", type=int, default=1000)
+    parser.add_argument("--test-size", type=int, default=SPLIT[2], help="test trajectories for the card")
+    parser.add_argument("--backend", default="auto", help="datagen backend: auto, mjx or mujoco")
+    parser.add_argument("--set", action="append", default=[], help="override a recipe/model field: key=json")
+    parser.add_argument("--suffix", default="", help="run folder runs/<name>-<suffix> (for variants)")
+    parser.add_argument("--quiet", action="store_true")
+    args = parser.parse_args(argv)
+    global BACKEND
+    BACKEND = args.backend
+    names = list(RECIPES) if "all" in args.names else args.names
+    for name in names:
+        {"data": data, "train": train, "install": install, "card": card}[args.action](name, args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
