@@ -108,7 +108,8 @@ def splits(recipe: Recipe, data_dir: Path) -> tuple[np.ndarray, np.ndarray, np.n
 
 def train(name: str, args: argparse.Namespace) -> None:
     from guided_jax.model import ModelConfig, named_config
-    from guided_jax.train import TrainConfig, train as run_training
+    from guided_jax.train import TrainConfig
+    from guided_jax.train import train as run_training
 
     recipe = RECIPES[name]
     overrides = _parse_overrides(args.set)
