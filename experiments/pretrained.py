@@ -154,14 +154,88 @@ def install(name: str, args: argparse.Namespace) -> None:
 
 
 def card(name: str, args: argparse.Namespace) -> None:
-    from guided_jax.pretrained import evaluate_pretrained, write_model_card
+    """Evaluate the shipped weights on the recipe's test split; write <name>.md and <name>.json."""
+    import jax
+
+    from guided_jax.metrics import trajectory_distances
+    from guided_jax.model.io import read_header
+    from guided_jax.pretrained import load_pretrained, pretrained_path
 
     recipe = RECIPES[name]
-    _, _, test_x, _ = splits(recipe, Path(args.data_dir))
-    figures = evaluate_pretrained(name, test_x[: args.test_size], seed=0)
-    path = write_model_card(name, recipe, figures)
+    _, _, test_x, meta = splits(recipe, Path(args.data_dir))
+    test_x = test_x[: args.test_size]
+    model, header = load_pretrained(name), read_header(pretrained_path(name))
+    extra = header["extra"]
+    dof = 6 if meta["test_robot"] == "ur5e" else None
+    dist = trajectory_distances(model, test_x, key=jax.random.key(0), dof=dof)
+    unit = "m" if recipe.space == "ee" else "deg"
+    figures = {
+        "name": name,
+        "space": recipe.space,
+        "unit": unit,
+        "test_robot": meta["test_robot"],
+        "test_trajectories": int(len(test_x)),
+        **{k: _summary(v) for k, v in dist.items() if not k.endswith("_traj")},
+    }
+    log = [json.loads(line) for line in (PRETRAINED_DIR / f"{name}.log.jsonl").read_text().splitlines() if line]
+    best = min(log, key=lambda r: r["val_nll"])
+    card_json = {"figures": figures, "best_validation": best, "steps_trained": log[-1]["step"],
+                 "train_seconds": log[-1]["seconds"], "config": header["config"], "recipe": extra["recipe"],
+                 "train_config": extra["train_config"], "data": {k: meta[k] for k in meta}}  # fmt: skip
+    (PRETRAINED_DIR / f"{name}.json").write_text(json.dumps(card_json, indent=1) + "\n")
+    (PRETRAINED_DIR / f"{name}.md").write_text(_card_markdown(name, recipe, card_json))
     print(json.dumps(figures, indent=1))
-    print(f"wrote {path}")
+    print(f"wrote {PRETRAINED_DIR / (name + '.md')}")
+
+
+def _summary(values) -> dict:
+    values = np.asarray(values, np.float64)
+    return {"mean": float(values.mean()), "median": float(np.median(values)), "p95": float(np.quantile(values, 0.95))}
+
+
+def _card_markdown(name: str, recipe: Recipe, card: dict) -> str:
+    f, best, cfg, tc = card["figures"], card["best_validation"], card["config"], card["train_config"]
+    u = f["unit"]
+    rows = "\n".join(
+        f"| {label} | {f[key + '_last']['mean']:.4g} | {f[key + '_last']['median']:.4g} | "
+        f"{f[key + '_mean']['mean']:.4g} | {f[key + '_mean']['median']:.4g} |"
+        for label, key in (("posterior reconstruction (mean latent, mean path)", "posterior"),
+                           ("prior sample (sampled latent, sampled path)", "prior"))
+    )  # fmt: skip
+    data = card["data"]
+    return f"""# Model card: `{name}`
+
+{recipe.note}. Load with `guided_jax.load_pretrained("{name}")`; retrain from scratch with
+`python experiments/pretrained.py train {name}` (then `install {name}` and `card {name}`).
+
+## Data
+- Training: {", ".join(data["train_robots"])} ({data["split"][0]:,} trajectories each), validation:
+  {data["val_robot"]} ({data["split"][1]:,}), test: {data["test_robot"]} ({f["test_trajectories"]:,}); T = 64,
+  {recipe.space} space. Demonstrations: `guided_jax.generate_dataset(robot, {data["episodes_per_robot"]}, seed=0)`
+  (PD-controlled episodes; SHA-256 of the datasets in `{name}.json`).
+
+## Model and training
+- Config: `{recipe.config}` — width {cfg["embed_dim"]}, encoder depth {cfg["encoder_depth"]}, latents
+  K = {cfg["num_latents"]} × m = {cfg["latent_dim"]}, decoder {cfg["decoder_layers"]} layers × {cfg["decoder_heads"]}
+  heads, velocity tokens {cfg["velocity_tokens"]}, goal-offset tokens {cfg["goal_offset_tokens"]}.
+- RAdam lr {tc["learning_rate"]}, batch {tc["batch_size"]}, mixup {tc["mixup"]}, decoder-input noise
+  {tc["input_noise"]}, ξ_rec {tc["rec_threshold"]}, ξ_kl {tc["kl_threshold"]};
+  {card["steps_trained"]:,} steps in {card["train_seconds"] / 60:.1f} min; shipped weights: the best validation
+  NLL, at step {best["step"]:,}.
+
+## Validation (at the shipped step, from the training log)
+val NLL {best["val_nll"]:.2f} nats per trajectory (rec {best["val_rec"]:.3f} nats per element, KL
+{best["val_kl"]:.3f} nats per latent scalar); posterior reconstruction of {tc["eval_size"]} validation
+trajectories: {best["recon_err_last"]:.4g} at x_(T-1), {best["recon_err_mean"]:.4g} over the trajectory
+({"m" if recipe.space == "ee" else "rad RMSE"}).
+
+## Test figures, measured on these weights (`python experiments/pretrained.py card {name}`)
+Distance to the original test trajectory ({u}; {"L2" if u == "m" else "RMSE over joints"}):
+
+| samples | at x_(T-1), mean | median | over the trajectory, mean | median |
+|---|---:|---:|---:|---:|
+{rows}
+"""
 
 
 def main(argv: list[str] | None = None) -> int:
