@@ -45,7 +45,7 @@ class Recipe:
     learning_rate: float = 1e-3
     kl_threshold: float = 2.0
     rec_threshold: float = -6.0
-    input_noise: float = 0.02
+    input_noise: float = 0.05
     note: str = ""
 
 
