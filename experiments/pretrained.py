@@ -43,6 +43,7 @@ class Recipe:
     config: str = "compact"
     steps: int = 30_000
     learning_rate: float = 1e-3
+    batch_size: int | None = None  # None: the paper's 256 (ee) / 128 (joint)
     kl_threshold: float = 2.0
     rec_threshold: float = -6.0
     input_noise: float = 0.05
@@ -126,7 +127,7 @@ def train(name: str, args: argparse.Namespace) -> None:
     run_name = name + (f"-{args.suffix}" if args.suffix else "")
     train_x, val_x, _, meta = splits(recipe, Path(args.data_dir))
     cfg = TrainConfig(
-        steps=args.steps or recipe.steps, learning_rate=recipe.learning_rate, kl_threshold=recipe.kl_threshold,
+        steps=args.steps or recipe.steps, learning_rate=recipe.learning_rate, batch_size=recipe.batch_size, kl_threshold=recipe.kl_threshold,
         rec_threshold=recipe.rec_threshold, input_noise=recipe.input_noise, eval_every=args.eval_every,
     )  # fmt: skip
     started = time.perf_counter()
