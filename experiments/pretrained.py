@@ -127,8 +127,9 @@ def train(name: str, args: argparse.Namespace) -> None:
     run_name = name + (f"-{args.suffix}" if args.suffix else "")
     train_x, val_x, _, meta = splits(recipe, Path(args.data_dir))
     cfg = TrainConfig(
-        steps=args.steps or recipe.steps, learning_rate=recipe.learning_rate, batch_size=recipe.batch_size, kl_threshold=recipe.kl_threshold,
-        rec_threshold=recipe.rec_threshold, input_noise=recipe.input_noise, eval_every=args.eval_every,
+        steps=args.steps or recipe.steps, learning_rate=recipe.learning_rate, batch_size=recipe.batch_size,
+        kl_threshold=recipe.kl_threshold, rec_threshold=recipe.rec_threshold, input_noise=recipe.input_noise,
+        eval_every=args.eval_every,
     )  # fmt: skip
     started = time.perf_counter()
     run_training(
