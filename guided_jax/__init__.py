@@ -7,15 +7,33 @@ Stages, one sub-package each: ``robots`` (MJCF arms, forward kinematics) → ``d
 __version__ = "0.1.0"
 
 from guided_jax.data import Dataset, EpisodeConfig, generate_dataset  # noqa: E402
-from guided_jax.decode import Constraints, GenerateResult, generate, stream_init, stream_step  # noqa: E402
+from guided_jax.decode import (  # noqa: E402
+    AccelerationBounds,
+    Constraints,
+    GenerateResult,
+    PositionBounds,
+    Satisfaction,
+    SphereObstacles,
+    VelocityBounds,
+    ViaPoint,
+    generate,
+    stream_init,
+    stream_step,
+)
 from guided_jax.errors import DatasetFormatError, GuidedJaxError, InvalidModelError, UnknownRobotError  # noqa: E402
 from guided_jax.model import TrajectoryModel, load_model, save_model  # noqa: E402
 from guided_jax.robots import ROBOT_NAMES, Robot, load_robot  # noqa: E402
 
 __all__ = [
     "ROBOT_NAMES",
+    "AccelerationBounds",
     "Constraints",
     "GenerateResult",
+    "PositionBounds",
+    "Satisfaction",
+    "SphereObstacles",
+    "VelocityBounds",
+    "ViaPoint",
     "TrajectoryModel",
     "generate",
     "load_model",
