@@ -1,13 +1,17 @@
-"""generate(): bounds on every step, via points, vmap over problems, input checks."""
+"""generate(): bounds on every step, via points, vmap over problems, joint limits, one
+compiled program per shape, beam-search scores, input checks."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import untrained_ee_model
 
+import guided_jax as gj
 from guided_jax.decode.constraints import Constraints
-from guided_jax.decode.generate import generate
+from guided_jax.decode.generate import _generate, _joint_range, generate
+from guided_jax.model import init_model, tiny_config
 
 H = 16
 
@@ -15,6 +19,16 @@ H = 16
 @pytest.fixture(scope="module")
 def model():
     return untrained_ee_model(16, H, seed=0)
+
+
+@pytest.fixture(scope="module")
+def joint_model():
+    """A tiny untrained joint-space Panda model (7 joints, identity normalisation: rad)."""
+    return init_model(tiny_config(7), space="joint", robot="panda", key=jax.random.key(1))
+
+
+def _traces() -> int:
+    return eqx.debug.get_num_traces(_generate.__wrapped__)
 
 
 def test_velocity_and_acceleration_bounds_hold_on_every_step(model):
@@ -113,3 +127,135 @@ def test_beam_search_avoids_a_sphere_on_the_path(model):
     )
     res = generate(m, start, goal, cons, key=jax.random.key(9), horizon=H, beam_size=8, temperature=2.0)
     assert bool(res.satisfied.obstacles), float(res.satisfied.worst_obstacle)
+
+
+def test_a_list_of_items_equals_its_combined_value(model):
+    m, data = model
+    start, goal = jnp.asarray(data.ee[4, 0]), jnp.asarray(data.ee[4, -1])
+    items = [gj.VelocityBounds(-0.3, 0.3), gj.ViaPoint(5, data.ee[4, 5]), gj.PositionBounds(-2.0, 2.0)]
+    listed = generate(m, start, goal, items, key=jax.random.key(12), horizon=H)
+    combined = generate(m, start, goal, Constraints.combine(3, items), key=jax.random.key(12), horizon=H)
+    np.testing.assert_array_equal(listed.trajectory, combined.trajectory)
+    np.testing.assert_allclose(listed.trajectory[5], data.ee[4, 5], atol=1e-6)
+
+
+def test_new_values_of_the_same_shapes_do_not_retrace(model):
+    m, data = model
+    calls = []
+    for i in range(3):  # different start, goal, bounds, via point and obstacle values; same shapes
+        start, goal = jnp.asarray(data.ee[i, 0]), jnp.asarray(data.ee[i, -1])
+        items = [gj.VelocityBounds(-0.05 * (i + 1), 0.05 * (i + 1)), gj.ViaPoint(3 + i, data.ee[i + 1, 3 + i])]
+        items.append(gj.SphereObstacles(data.ee[i, H // 2], 0.02 * (i + 1), weight=10.0 * (i + 1)))
+        calls.append(lambda s=start, g=goal, c=items, i=i: generate(m, s, g, c, key=jax.random.key(i), horizon=H,
+                                                                    beam_size=8))  # fmt: skip
+    before = _traces()
+    calls[0]()
+    first = _traces()
+    assert first - before <= 1  # 0 if another test compiled this configuration already
+    for call in calls[1:]:
+        call()
+    assert _traces() == first and _generate._cache_size() >= 1
+
+
+def test_joint_limits_bound_joint_space_models(joint_model):
+    m = joint_model
+    lower, upper = gj.load_robot("panda").joint_range.T.astype(np.float32)
+    mid = jnp.asarray((lower + upper) / 2)
+    key = jax.random.key(13)
+    free = np.asarray(generate(m, mid, mid, key=key, horizon=H, temperature=3.0, joint_limits=False).trajectory)
+    assert ((free < lower) | (free > upper)).any()  # without the limits this model leaves the range
+    bounded = generate(m, mid, mid, key=key, horizon=H, temperature=3.0)
+    traj = np.asarray(bounded.trajectory)
+    assert ((traj >= lower - 1e-6) & (traj <= upper + 1e-6)).all()
+    assert bool(bounded.satisfied.position)
+    # the caller's bounds intersect with the joint range: tighter below, looser above
+    user = [gj.PositionBounds(mid - 0.1, mid + 10.0)]
+    traj = np.asarray(generate(m, mid, mid, user, key=key, horizon=H, temperature=3.0).trajectory)
+    assert (traj >= np.asarray(mid) - 0.1 - 1e-6).all() and (traj <= upper + 1e-6).all()
+
+
+def test_padded_joints_of_six_dof_arms_stay_unbounded():
+    lower, upper = _joint_range("ur5e", 7)
+    limits = gj.load_robot("ur5e").joint_range
+    np.testing.assert_allclose(lower[:6], limits[:, 0], rtol=1e-6)
+    np.testing.assert_allclose(upper[:6], limits[:, 1], rtol=1e-6)
+    assert lower[6] == -np.inf and upper[6] == np.inf
+
+
+def test_streaming_keeps_joint_limits_and_takes_items(joint_model):
+    m = joint_model
+    lower, upper = gj.load_robot("panda").joint_range.T.astype(np.float32)
+    mid = jnp.asarray((lower + upper) / 2)
+    state = gj.stream_init(m, mid, mid, [gj.VelocityBounds(-0.5, 0.5)], key=jax.random.key(14), horizon=H,
+                           temperature=3.0)  # fmt: skip
+    points = [np.asarray(mid)]
+    for _ in range(H - 2):
+        state, setpoint = gj.stream_step(m, state, [gj.VelocityBounds(-0.5, 0.5)])
+        points.append(np.asarray(setpoint))
+    points = np.stack(points)
+    assert ((points >= lower - 1e-6) & (points <= upper + 1e-6)).all()
+    assert np.abs(np.diff(points, axis=0)).max() <= 0.5 + 1e-6
+
+
+def test_beam_scores_are_monotone_in_the_penalty(model):
+    from guided_jax.decode.beam import score_candidates
+    from guided_jax.decode.cache import init_cache
+    from guided_jax.decode.generate import _normalised, latent
+
+    m, data = model
+    norm, S = m.normalizer, 64
+    start, goal = jnp.asarray(data.ee[0, 0]), jnp.asarray(data.ee[0, -1])
+    s = norm.encode(start)
+    z = latent(m, start, goal, jax.random.key(0), jnp.zeros((H, 3)), H, False)
+    _, mean, std = init_cache(m.cvae.decoder, z, s, norm.encode(goal), H, H)
+    keys = jax.random.split(jax.random.key(15), S)[None]  # one beam, S candidates
+
+    def totals(weight, radius):
+        cons = Constraints.create(
+            3, obstacle_centers=[norm.decode(mean)], obstacle_radii=radius, obstacle_weight=weight
+        )
+        ncons = _normalised(cons, norm.mean, norm.scale)
+        args = (keys, mean[None], std[None], s[None], s[None], jnp.array([-1.5]), 1, ncons, cons, norm, 2.0, None)
+        cand, _, logp, total = jax.jit(score_candidates)(*args)
+        return np.asarray(norm.decode(cand[0])), np.asarray(logp[0]), np.asarray(total[0])
+
+    cand, logp, _ = totals(0.0, 1.0)
+    distance = np.linalg.norm(cand - np.asarray(norm.decode(mean)), axis=-1)
+    radius = float(np.median(distance))  # half the candidates inside the sphere
+    inside = distance < radius
+    scores = [totals(w, radius)[2] for w in (0.0, 1.0, 10.0, 100.0, 1000.0)]
+    np.testing.assert_allclose(scores[0], -1.5 + logp, rtol=1e-6)  # no penalty: beam score + log-density
+    for lighter, heavier in zip(scores, scores[1:]):
+        assert (heavier[inside] < lighter[inside]).all()
+        np.testing.assert_array_equal(heavier[~inside], lighter[~inside])
+
+
+BAD_CALLS = [
+    (dict(constraints=[gj.PositionBounds([0.0, 0.0], 1.0)]), r"constraints\[0\] \(PositionBounds\).lower has shape"),
+    (dict(constraints=Constraints.create(2)), "the model has 3"),
+    (dict(constraints="slow"), "constraints must be None, a Constraints value, or a list"),
+    (dict(constraints=[gj.ViaPoint(H - 1, [0.0, 0.0, 0.0])]), r"lie outside 1 \.\. 14"),
+    (dict(beam_size=0), "beam_size must be a positive integer"),
+    (dict(beam_size=2.0), "beam_size must be a positive integer"),
+    (dict(search="greedy"), "search must be one of beam, cbs"),
+    (dict(temperature=0.0), "temperature must be a positive finite scalar"),
+    (dict(temperature=float("nan")), "temperature must be a positive finite scalar"),
+    (dict(temperature=float("inf")), "temperature must be a positive finite scalar"),
+    (dict(demo=jnp.zeros((H - 1, 3))), r"demo must have shape \(16, 3\)"),
+    (dict(demo=jnp.full((H, 3), jnp.nan)), "demo must be finite"),
+    (dict(key=0), "key must be one PRNG key"),
+    (dict(key=jax.random.split(jax.random.key(0), 2)), "key must be one PRNG key"),
+    (dict(joint_limits="yes"), "joint_limits must be True or False"),
+    (dict(start=jnp.array([0.0, jnp.inf, 0.0])), "start must be finite"),
+    (dict(horizon=2), "horizon must be an integer in 3 .. "),
+]
+
+
+@pytest.mark.parametrize("kwargs,match", BAD_CALLS)
+def test_every_bad_argument_is_named_before_compilation(model, kwargs, match):
+    m, _ = model
+    args = dict(start=jnp.zeros(3), goal=jnp.zeros(3), constraints=None, key=jax.random.key(0), horizon=H) | kwargs
+    before = _traces()
+    with pytest.raises(ValueError, match=match):
+        generate(m, args.pop("start"), args.pop("goal"), args.pop("constraints"), **args)
+    assert _traces() == before

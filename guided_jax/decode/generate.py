@@ -1,4 +1,4 @@
-"""``generate``: one guided trajectory from start to goal (beam width 1; beam search follows).
+"""``generate``: one guided trajectory from start to goal (sampling, beam search or constrained beam search).
 
 The latent comes from the prior ``p(z | x_1, x_T)`` or from the posterior of a demonstration;
 the decoder then runs KV-cached in one ``lax.scan``. At each step the predictive Gaussian is
@@ -10,6 +10,7 @@ bounds, then sampled exactly. Everything is in normalised units inside, physical
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import equinox as eqx
@@ -19,7 +20,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from guided_jax.decode.cache import decode_step, init_cache
-from guided_jax.decode.constraints import Box, Constraints
+from guided_jax.decode.constraints import Box, Constraints, as_constraints
 from guided_jax.decode.truncated import truncated_normal
 from guided_jax.model.trained import TrajectoryModel
 from guided_jax.train.losses import gaussian_nll
@@ -106,7 +107,16 @@ def _end_effector(traj, kinematics):
     return jax.vmap(kinematics)(traj)
 
 
-def _satisfaction(traj, cons: Constraints, kinematics=None, tolerance: float = 1e-5) -> Satisfaction:
+VIA_TOLERANCE = 1e-5  # physical units; plus 1e-6 relative, for the float32 round trip of the normalisation
+
+
+def _via_reached(position, target, tolerance: float = VIA_TOLERANCE):
+    """Whether ``position`` (..., d) meets the via point ``target`` (..., d) (max-norm, physical)."""
+    error = jnp.abs(position - target).max(-1)
+    return error <= tolerance + 1e-6 * jnp.abs(target).max(-1)
+
+
+def _satisfaction(traj, cons: Constraints, kinematics=None, tolerance: float = VIA_TOLERANCE) -> Satisfaction:
     def excess(values, box):
         return jnp.maximum(jnp.maximum(box.lower - values, values - box.upper), 0.0).max()
 
@@ -114,8 +124,9 @@ def _satisfaction(traj, cons: Constraints, kinematics=None, tolerance: float = 1
     accel = jnp.diff(traj, n=2, axis=0)
     via = cons.via
     via_error = jnp.where(via.active, jnp.abs(traj[via.time] - via.position).max(-1), 0.0).max(initial=0.0)
+    via_ok = (~via.active | _via_reached(traj[via.time], via.position, tolerance)).all()
     worst = [excess(traj, cons.position), excess(velocity, cons.velocity), excess(accel, cons.acceleration), via_error]
-    ok = [w <= tolerance for w in worst[:3]] + [via_error <= tolerance + 1e-6 * jnp.abs(via.position).max(initial=0.0)]
+    ok = [w <= tolerance for w in worst[:3]] + [via_ok]
     obs = cons.obstacles
     ee = _end_effector(traj, kinematics)
     distance = jnp.linalg.norm(ee[:, None, :] - obs.center[None], axis=-1)  # (T, O)
@@ -160,54 +171,131 @@ def plain_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, 
     return GenerateResult(traj, logp, sat)
 
 
+SEARCHES = ("beam", "cbs")
+
+
+@functools.partial(jax.jit, static_argnames=("horizon", "beams", "search", "use_demo"))
+@eqx.debug.assert_max_traces(max_traces=None)  # counts traces: eqx.debug.get_num_traces(_generate.__wrapped__)
+def _generate(model, start, goal, cons, key, demo, temperature, joint_range, kinematics, *, horizon: int, beams: int,
+              search: str, use_demo: bool) -> GenerateResult:  # fmt: skip
+    """The one compiled program behind :func:`generate` (one per model structure and static
+    arguments; new start, goal, constraint values and keys reuse it)."""
+    from guided_jax.decode.beam import beam_generate
+    from guided_jax.decode.cbs import cbs_generate
+
+    if joint_range is not None:
+        cons = _within(cons, *joint_range)
+    k_z, k_steps = jax.random.split(key)
+    z = latent(model, start, goal, k_z, demo, horizon, use_demo)
+    run = beam_generate if search == "beam" else cbs_generate
+    return run(model, start, goal, cons, k_steps, z, temperature, kinematics, horizon, beams)
+
+
 def generate(
     model: TrajectoryModel,
     start: Float[Array, " d"],
     goal: Float[Array, " d"],
-    constraints: Constraints | None = None,
+    constraints: Constraints | Sequence | None = None,
     *,
     key: PRNGKeyArray,
     demo: Float[Array, "T d"] | None = None,
     beam_size: int = 1,
+    search: str = "beam",
     temperature: float = 1.0,
     horizon: int = 64,
+    joint_limits: bool = True,
 ) -> GenerateResult:
     """One trajectory of ``horizon`` samples from ``start`` to ``goal`` (physical units).
 
-    ``demo`` (T, d): imitate a demonstration (latent from its posterior, mean) instead of
-    sampling the prior. Bounds, via points and obstacles come from ``constraints``; with
-    ``beam_size`` > 1 beam search scores obstacles (on the end effector, through the robot's
-    fk for joint-space models). ``jax.vmap`` over start, goal, constraints and key.
+    ``constraints``: a :class:`Constraints` value, or a list of items (``PositionBounds``,
+    ``VelocityBounds``, ``AccelerationBounds``, ``ViaPoint``, ``SphereObstacles``) combined by
+    :meth:`Constraints.combine`. ``demo`` (T, d): imitate a demonstration (latent from its
+    posterior, mean) instead of sampling the prior. ``search="beam"`` with ``beam_size`` S > 1
+    is beam search scoring obstacles (on the end effector, through the robot's fk for
+    joint-space models); ``search="cbs"`` is constrained beam search with banks for via points
+    (``decode/cbs.py``). For joint-space models the robot's joint range is an implicit position
+    bound unless ``joint_limits=False``. ``jax.vmap`` over start, goal, constraints (a stack of
+    ``Constraints`` values of one shape) and key; one compiled program serves every call of
+    the same shapes and static arguments.
     """
-    from guided_jax.decode.beam import beam_generate
-
-    if not isinstance(beam_size, int) or beam_size < 1:
-        raise ValueError(f"beam_size must be a positive integer, got {beam_size!r}")
     d = model.config.data_dim
-    if not isinstance(horizon, int) or not 3 <= horizon <= model.config.max_horizon:
+    if isinstance(beam_size, bool) or not isinstance(beam_size, int) or beam_size < 1:
+        raise ValueError(f"beam_size must be a positive integer, got {beam_size!r}")
+    if search not in SEARCHES:
+        raise ValueError(f"search must be one of {', '.join(SEARCHES)}; got {search!r}")
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or not 3 <= horizon <= model.config.max_horizon:
         raise ValueError(f"horizon must be an integer in 3 .. {model.config.max_horizon}, got {horizon!r}")
-    for name, value in (("start", start), ("goal", goal)):
-        if jnp.shape(value) != (d,):
-            raise ValueError(f"{name} must have shape ({d},) for this {model.space} model, got {jnp.shape(value)}")
-        if not isinstance(value, jax.core.Tracer) and not np.isfinite(np.asarray(value)).all():
-            raise ValueError(f"{name} must be finite")
-    if not temperature > 0:
-        raise ValueError(f"temperature must be positive, got {temperature}")
-    constraints = constraints if constraints is not None else Constraints.create(d)
-    if constraints.position.lower.shape != (d,):
-        raise ValueError(f"constraints are for {constraints.position.lower.shape[-1]} dimensions, the model has {d}")
-    if not isinstance(constraints.via.time, jax.core.Tracer):
-        constraints.check_horizon(horizon)
+    start, goal = _point(start, d, "start", model.space), _point(goal, d, "goal", model.space)
+    _check_temperature(temperature)
+    _check_key(key)
+    if not isinstance(joint_limits, bool):
+        raise ValueError(f"joint_limits must be True or False, got {joint_limits!r}")
+    constraints = as_constraints(constraints, d, horizon)
+    if search == "cbs" and _is_concrete(constraints.via.active) and not np.asarray(constraints.via.active).any():
+        raise ValueError('search="cbs" needs at least one via point (constraints with a ViaPoint); use search="beam"')
     use_demo = demo is not None
-    if use_demo and jnp.shape(demo) != (horizon, d):
-        raise ValueError(f"demo must have shape ({horizon}, {d}), got {jnp.shape(demo)}")
+    if use_demo:
+        if jnp.shape(demo) != (horizon, d):
+            raise ValueError(f"demo must have shape ({horizon}, {d}) (horizon, data_dim), got {jnp.shape(demo)}")
+        if _is_concrete(demo) and not np.isfinite(np.asarray(demo)).all():
+            raise ValueError("demo must be finite")
     demo = jnp.zeros((horizon, d)) if demo is None else jnp.asarray(demo, jnp.float32)
-    start, goal = jnp.asarray(start, jnp.float32), jnp.asarray(goal, jnp.float32)
-    k_z, k_steps = jax.random.split(key)
-    z = latent(model, start, goal, k_z, demo, horizon, use_demo)
+    joint_range = _joint_range(model.robot, d) if model.space == "joint" and joint_limits else None
     kinematics = _robot_kinematics(model.robot) if model.space == "joint" else None
-    return beam_generate(model, start, goal, constraints, k_steps, z, jnp.float32(temperature), kinematics,
-                         horizon, beam_size)  # fmt: skip
+    return _generate(model, start, goal, constraints, key, demo, jnp.float32(temperature), joint_range, kinematics,
+                     horizon=horizon, beams=beam_size, search=search, use_demo=use_demo)  # fmt: skip
+
+
+def _is_concrete(*values) -> bool:
+    return not any(isinstance(v, jax.core.Tracer) for v in values)
+
+
+def _point(value, d: int, name: str, space: str) -> Array:
+    if jnp.shape(value) != (d,):
+        raise ValueError(f"{name} must have shape ({d},) for this {space} model, got {jnp.shape(value)}")
+    if _is_concrete(value) and not np.isfinite(np.asarray(value)).all():
+        raise ValueError(f"{name} must be finite")
+    return jnp.asarray(value, jnp.float32)
+
+
+def _check_temperature(temperature) -> None:
+    if _is_concrete(temperature) and (jnp.shape(temperature) != () or not 0 < float(temperature) < np.inf):
+        raise ValueError(f"temperature must be a positive finite scalar, got {temperature!r}")
+
+
+def _check_key(key) -> None:
+    typed = hasattr(key, "dtype") and jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
+    raw = hasattr(key, "dtype") and key.dtype == jnp.uint32 and jnp.shape(key) == (2,)
+    if not (typed and jnp.shape(key) == ()) and not raw:
+        raise ValueError(f"key must be one PRNG key (jax.random.key(seed)), got {type(key).__name__} "
+                         f"of shape {jnp.shape(key)}")  # fmt: skip
+
+
+def _within(cons: Constraints, lower, upper) -> Constraints:
+    """``cons`` with its position bounds intersected with ``[lower, upper]`` (d,) (traceable)."""
+    box = Box(jnp.maximum(cons.position.lower, lower), jnp.minimum(cons.position.upper, upper))
+    return eqx.tree_at(lambda c: c.position, cons, box)
+
+
+_within_jit = jax.jit(_within)  # for callers outside jit: one dispatch (~50 µs) instead of ~350 µs eager
+
+
+@functools.cache
+def _joint_range(name: str, d: int) -> tuple[np.ndarray, np.ndarray]:
+    """The joint range of robot ``name`` as (d,) lower and upper bounds; ±inf on padded dims."""
+    from guided_jax.robots import load_robot
+
+    try:
+        robot = load_robot(name)
+    except ValueError as err:
+        raise ValueError(f"joint_limits: the robot {name!r} of this joint-space model cannot be loaded ({err}); "
+                         "pass joint_limits=False to decode without its joint range") from err  # fmt: skip
+    limits = robot.joint_range
+    if len(limits) > d:
+        raise ValueError(f"joint_limits: robot {name!r} has {len(limits)} joints, the model {d} dimensions")
+    lower, upper = np.full(d, -np.inf, np.float32), np.full(d, np.inf, np.float32)
+    lower[: len(limits)], upper[: len(limits)] = limits[:, 0], limits[:, 1]
+    return lower, upper
 
 
 @functools.cache

@@ -14,6 +14,7 @@ minus obstacle penalty), the best one sent. The state holds that one history (no
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 
 import equinox as eqx
 import jax
@@ -22,8 +23,17 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from guided_jax.decode.beam import score_candidates
 from guided_jax.decode.cache import DecoderCache, decode_step, init_cache
-from guided_jax.decode.constraints import Constraints
-from guided_jax.decode.generate import _normalised, _robot_kinematics, latent
+from guided_jax.decode.constraints import Constraints, as_constraints
+from guided_jax.decode.generate import (
+    _check_key,
+    _check_temperature,
+    _joint_range,
+    _normalised,
+    _point,
+    _robot_kinematics,
+    _within_jit,
+    latent,
+)
 from guided_jax.model.trained import TrajectoryModel
 
 
@@ -47,7 +57,7 @@ def stream_init(
     model: TrajectoryModel,
     start,
     goal,
-    constraints: Constraints | None = None,
+    constraints: Constraints | Sequence | None = None,
     *,
     key: PRNGKeyArray,
     demo=None,
@@ -55,18 +65,23 @@ def stream_init(
     temperature: float = 1.0,
     horizon: int = 64,
 ) -> StreamState:
-    """Start streaming a trajectory of ``horizon`` samples from ``start`` to ``goal`` (physical)."""
-    del constraints  # constraints are given per step; accepted here for a symmetric API
-    if not isinstance(beam_size, int) or beam_size < 1:
+    """Start streaming a trajectory of ``horizon`` samples from ``start`` to ``goal`` (physical).
+    ``constraints`` (a ``Constraints`` value or a list of items) are only checked here; they
+    are given to every :func:`stream_step`."""
+    if isinstance(beam_size, bool) or not isinstance(beam_size, int) or beam_size < 1:
         raise ValueError(f"beam_size must be a positive integer, got {beam_size!r}")
     d = model.config.data_dim
-    for name, value in (("start", start), ("goal", goal)):
-        if jnp.shape(value) != (d,):
-            raise ValueError(f"{name} must have shape ({d},), got {jnp.shape(value)}")
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or not 3 <= horizon <= model.config.max_horizon:
+        raise ValueError(f"horizon must be an integer in 3 .. {model.config.max_horizon}, got {horizon!r}")
+    start, goal = _point(start, d, "start", model.space), _point(goal, d, "goal", model.space)
+    _check_temperature(temperature)
+    _check_key(key)
+    as_constraints(constraints, d, horizon)
     use_demo = demo is not None
+    if use_demo and jnp.shape(demo) != (horizon, d):
+        raise ValueError(f"demo must have shape ({horizon}, {d}) (horizon, data_dim), got {jnp.shape(demo)}")
     demo = jnp.zeros((horizon, d)) if demo is None else jnp.asarray(demo, jnp.float32)
     k_z, k_rest = jax.random.split(key)
-    start, goal = jnp.asarray(start, jnp.float32), jnp.asarray(goal, jnp.float32)
     z = latent(model, start, goal, k_z, demo, horizon, use_demo)
     return _init(model, start, goal, z, k_rest, jnp.float32(temperature), horizon, beam_size)
 
@@ -86,12 +101,25 @@ def _init(model, start, goal, z, key, temperature, horizon: int, beams: int) -> 
 
 
 def stream_step(
-    model: TrajectoryModel, state: StreamState, constraints: Constraints | None = None, observed=None
+    model: TrajectoryModel,
+    state: StreamState,
+    constraints: Constraints | Sequence | None = None,
+    observed=None,
+    *,
+    joint_limits: bool = True,
 ) -> tuple[StreamState, Float[Array, " d"]]:
     """The next setpoint (physical units). ``observed`` (d,), physical: the measured position
-    that replaces the previous setpoint. After the last sample the goal is returned."""
+    that replaces the previous setpoint. After the last sample the goal is returned.
+
+    ``constraints``: a ``Constraints`` value or a list of items (combined each call: in a
+    control loop, combine once with fixed ``max_via``/``max_obstacles`` so that changed
+    constraints keep their shapes and nothing recompiles). Joint-space models stay inside the
+    robot's joint range unless ``joint_limits=False``.
+    """
     d = model.config.data_dim
-    constraints = constraints if constraints is not None else Constraints.create(d)
+    constraints = as_constraints(constraints, d, state.step_keys.shape[0] + 2)
+    if model.space == "joint" and joint_limits:
+        constraints = _within_jit(constraints, *_joint_range(model.robot, d))
     use_observed = observed is not None
     observed = jnp.zeros(d, jnp.float32) if observed is None else jnp.asarray(observed, jnp.float32)
     if observed.shape != (d,):
