@@ -259,3 +259,19 @@ def test_every_bad_argument_is_named_before_compilation(model, kwargs, match):
     with pytest.raises(ValueError, match=match):
         generate(m, args.pop("start"), args.pop("goal"), args.pop("constraints"), **args)
     assert _traces() == before
+
+
+def test_streaming_names_bad_arguments(model):
+    m, _ = model
+    start, goal, key = jnp.zeros(3), jnp.ones(3), jax.random.key(0)
+    with pytest.raises(ValueError, match=r"lie outside 1 \.\. 14"):
+        gj.stream_init(m, start, goal, [gj.ViaPoint(H - 1, [0.0, 0.0, 0.0])], key=key, horizon=H)
+    with pytest.raises(ValueError, match="temperature must be a positive finite scalar"):
+        gj.stream_init(m, start, goal, key=key, horizon=H, temperature=-1.0)
+    state = gj.stream_init(m, start, goal, key=key, horizon=H)
+    with pytest.raises(ValueError, match=r"lie outside 1 \.\. 14"):
+        gj.stream_step(m, state, [gj.ViaPoint(H - 1, [0.0, 0.0, 0.0])])
+    with pytest.raises(ValueError, match="observed must be finite"):
+        gj.stream_step(m, state, observed=jnp.array([0.0, jnp.nan, 0.0]))
+    with pytest.raises(ValueError, match=r"constraints\[0\] \(VelocityBounds\).lower has shape"):
+        gj.stream_step(m, state, [gj.VelocityBounds([-1.0, -1.0], 1.0)])

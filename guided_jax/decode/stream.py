@@ -19,6 +19,7 @@ from collections.abc import Sequence
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from guided_jax.decode.beam import score_candidates
@@ -124,6 +125,8 @@ def stream_step(
     observed = jnp.zeros(d, jnp.float32) if observed is None else jnp.asarray(observed, jnp.float32)
     if observed.shape != (d,):
         raise ValueError(f"observed must have shape ({d},), got {observed.shape}")
+    if use_observed and not isinstance(observed, jax.core.Tracer) and not np.isfinite(np.asarray(observed)).all():
+        raise ValueError(f"observed must be finite, got {np.asarray(observed).tolist()}")
     kinematics = _robot_kinematics(model.robot) if model.space == "joint" else None
     return _step(model, state, constraints, observed, jnp.asarray(use_observed), kinematics)
 
