@@ -53,6 +53,13 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _demo(args: argparse.Namespace) -> int:
+    from guided_jax.demo import run_demo
+
+    run_demo(args.out, model=args.model, seed=args.seed, execute=args.execute)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from guided_jax import __version__
     from guided_jax.data import BACKENDS
@@ -95,6 +102,13 @@ def build_parser() -> argparse.ArgumentParser:
     trainer.add_argument("--seed", type=int, default=0)
     trainer.add_argument("--quiet", action="store_true", help="no progress bar")
     trainer.set_defaults(run=_train)
+
+    demo = commands.add_parser("demo", help="the pretrained Panda model under every constraint kind, plots, execution")
+    demo.add_argument("--out", default="demo_out", help="folder for the PNG plots and results.json")
+    demo.add_argument("--model", default=None, help="a .gjm model file (default: the shipped panda-ee)")
+    demo.add_argument("--seed", type=int, default=0, help="seed of the demonstrations and of the samples")
+    demo.add_argument("--no-execute", dest="execute", action="store_false", help="skip the simulated execution")
+    demo.set_defaults(run=_demo)
     return parser
 
 
