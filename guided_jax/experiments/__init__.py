@@ -12,8 +12,9 @@ import importlib
 EXPERIMENTS = ("distances", "multi_robot", "position_bound", "velocity_acceleration", "via_points", "obstacles")
 
 
-def run_experiment(name: str, out_dir, *, quick: bool = False, seed: int = 0) -> dict:
+def run_experiment(name: str, out_dir, *, quick: bool = False, seed: int = 0, problems: int | None = None) -> dict:
+    """Run experiment ``name`` into ``out_dir``; ``problems`` overrides the number of test problems."""
     if name not in EXPERIMENTS:
         raise ValueError(f"experiment must be one of {', '.join(EXPERIMENTS)}; got {name!r}")
     module = importlib.import_module(f"guided_jax.experiments.{name}")
-    return module.run(out_dir, quick=quick, seed=seed)
+    return module.run(out_dir, quick=quick, seed=seed, problems=problems)

@@ -63,3 +63,32 @@ def pyplot():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def generate_many(model, starts, goals, constraints, keys, *, demos=None, batch: int = 64, **options):
+    """``gj.generate`` over N problems: vmapped in batches of ``batch`` (``lax.map``), one
+    compiled program. ``constraints``: one ``Constraints`` value for all problems, or a stack of
+    N (leading axis N). ``options``: ``beam_size``, ``search``, ``temperature``, ``horizon``.
+    Returns a ``GenerateResult`` with a leading axis N, as numpy arrays."""
+    import jax
+    import jax.numpy as jnp
+
+    from guided_jax.decode.generate import generate
+
+    n = len(starts)
+    stacked = jax.tree.leaves(constraints)[0].ndim == 2 and jax.tree.leaves(constraints)[0].shape[0] == n
+    use_demo = demos is not None
+    demos = jnp.zeros((n, 1)) if demos is None else jnp.asarray(demos, jnp.float32)
+
+    def one(args):
+        s, g, c, k, demo = args
+        return generate(model, s, g, c, key=k, demo=demo if use_demo else None, **options)
+
+    @jax.jit
+    def run(starts, goals, cons, keys, demos):
+        if not stacked:
+            cons = jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *jnp.shape(a))), cons)
+        return jax.lax.map(one, (starts, goals, cons, keys, demos), batch_size=min(batch, n))
+
+    out = run(jnp.asarray(starts, jnp.float32), jnp.asarray(goals, jnp.float32), constraints, keys, demos)
+    return jax.tree.map(np.asarray, out)

@@ -17,10 +17,10 @@ from guided_jax.pretrained import load_pretrained
 CASES = (("panda-ee", "panda", "ee", "m"), ("iiwa-joint", "iiwa", "joint", "deg"))
 
 
-def run(out_dir, *, quick: bool = False, seed: int = 0) -> dict:
+def run(out_dir, *, quick: bool = False, seed: int = 0, problems: int | None = None) -> dict:
     started = time.perf_counter()
     out = prepare(out_dir)
-    count = 128 if quick else 2048
+    count = problems or (128 if quick else 2048)
     plt = pyplot()
     fig, axes = plt.subplots(1, 2 * len(CASES), figsize=(4 * 2 * len(CASES), 3.6))
     results = {}

@@ -15,10 +15,10 @@ from guided_jax.pretrained import load_pretrained
 SINGLE = ("iiwa-ee", "ur5e-ee", "sawyer-ee")
 
 
-def run(out_dir, *, quick: bool = False, seed: int = 0) -> dict:
+def run(out_dir, *, quick: bool = False, seed: int = 0, problems: int | None = None) -> dict:
     started = time.perf_counter()
     out = prepare(out_dir)
-    count = 128 if quick else 2048
+    count = problems or (128 if quick else 2048)
     x = test_episodes("panda", count).ee
     key = jax.random.key(seed)
     multi = trajectory_distances(load_pretrained("multi-ee"), x, key=key)
