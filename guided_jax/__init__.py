@@ -6,6 +6,7 @@ Stages, one sub-package each: ``robots`` (MJCF arms, forward kinematics) → ``d
 
 __version__ = "0.1.0"
 
+from guided_jax import pretrained  # noqa: E402
 from guided_jax.data import Dataset, EpisodeConfig, generate_dataset  # noqa: E402
 from guided_jax.decode import (  # noqa: E402
     AccelerationBounds,
@@ -22,6 +23,7 @@ from guided_jax.decode import (  # noqa: E402
 )
 from guided_jax.errors import DatasetFormatError, GuidedJaxError, InvalidModelError, UnknownRobotError  # noqa: E402
 from guided_jax.model import TrajectoryModel, load_model, save_model  # noqa: E402
+from guided_jax.pretrained import load_pretrained  # noqa: E402
 from guided_jax.robots import ROBOT_NAMES, Robot, load_robot  # noqa: E402
 
 __all__ = [
@@ -36,6 +38,8 @@ __all__ = [
     "ViaPoint",
     "TrajectoryModel",
     "generate",
+    "load_pretrained",
+    "pretrained",
     "load_model",
     "save_model",
     "stream_init",
