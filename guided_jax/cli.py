@@ -18,14 +18,34 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _devices(text: str) -> int | str:
+    return text if text == "all" else _positive_int(text)
+
+
+def _add_device_flags(parser: argparse.ArgumentParser, what: str) -> None:
+    parser.add_argument("--devices", type=_devices, default=None,
+                        help=f"{what} over this many devices, or 'all' (default: one device)")  # fmt: skip
+    parser.add_argument("--distributed", action="store_true",
+                        help="join a multi-host run (jax.distributed.initialize; coordinator from "
+                             "JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID or the cluster)")  # fmt: skip
+
+
+def _start_distributed(args: argparse.Namespace) -> None:
+    if args.distributed:
+        from guided_jax.distributed import initialize
+
+        initialize()
+
+
 def _datagen(args: argparse.Namespace) -> int:
+    _start_distributed(args)
     from guided_jax.data import generate_dataset
     from guided_jax.robots import load_robot
 
     robot = load_robot(args.robot, ee_site=args.ee_site)
     data = generate_dataset(
         robot, args.episodes, seed=args.seed, backend=args.backend, out=args.out,
-        threads=args.threads, chunk_size=args.chunk_size, progress=not args.quiet,
+        threads=args.threads, chunk_size=args.chunk_size, progress=not args.quiet, devices=args.devices,
     )  # fmt: skip
     meta = data.metadata
     print(
@@ -36,6 +56,7 @@ def _datagen(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
+    _start_distributed(args)
     from guided_jax.data import Dataset
     from guided_jax.model import named_config
     from guided_jax.train import TrainConfig, train
@@ -47,7 +68,7 @@ def _train(args: argparse.Namespace) -> int:
     config = TrainConfig(steps=args.steps, seed=args.seed, **overrides)
     model = train(
         data, space=args.space, model_config=named_config(args.config, dim), train_config=config, out=args.out,
-        split=(args.train_size, args.val_size, args.test_size), progress=not args.quiet,
+        split=(args.train_size, args.val_size, args.test_size), progress=not args.quiet, devices=args.devices,
     )  # fmt: skip
     print(f"best model: {args.out}/best.gjm ({model.config.decoder_layers} decoder layers, space {model.space})")
     return 0
@@ -80,6 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
     datagen.add_argument("--chunk-size", type=_positive_int, default=4096,
                          help="episodes per chunk (one MJX call; the unit of resumption)")  # fmt: skip
     datagen.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_device_flags(datagen, "MJX backend: split each chunk's episodes")
     datagen.set_defaults(run=_datagen)
 
     from guided_jax.model import CONFIGS, SPACES
@@ -101,6 +123,7 @@ def build_parser() -> argparse.ArgumentParser:
     trainer.add_argument("--test-size", type=_positive_int, default=2_048)
     trainer.add_argument("--seed", type=int, default=0)
     trainer.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_device_flags(trainer, "data parallel: split each batch")
     trainer.set_defaults(run=_train)
 
     demo = commands.add_parser("demo", help="the pretrained Panda model under every constraint kind, plots, execution")

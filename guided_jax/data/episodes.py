@@ -99,7 +99,7 @@ def sample_episodes(robot: Robot, config: EpisodeConfig, seed: int, indices: np.
     """
     low, high = robot.joint_range[:, 0], robot.joint_range[:, 1]
     span = config.margin * (high - low)
-    with jax.default_device(jax.devices("cpu")[0]):
+    with jax.default_device(jax.local_devices(backend="cpu")[0]):  # this process's CPU (multi-host runs)
         drawn = _draw(
             int(seed), jnp.asarray(indices, dtype=jnp.uint32), jnp.asarray(low + span, jnp.float32),
             jnp.asarray(high - span, jnp.float32), config.via_probability, tuple(config.via_steps),

@@ -16,11 +16,13 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from jax.sharding import Mesh
 from tqdm.auto import tqdm
 
 from guided_jax import __version__
 from guided_jax.data.dataset import Dataset, write_atomically
 from guided_jax.data.episodes import EpisodeConfig, sample_episodes, simulation_model, stable_mask
+from guided_jax.distributed import Devices, broadcast_from_first, is_main, resolve_mesh
 from guided_jax.errors import InvalidModelError
 from guided_jax.robots import Robot, load_robot
 
@@ -39,13 +41,14 @@ def resolve_backend(backend: str) -> str:
 
 
 def make_simulator(
-    backend: str, model: mujoco.MjModel, config: EpisodeConfig, threads: int | None = None, batch: int = CHUNK
-):
-    """The backend's simulator; MJX compiles one call of ``batch`` episodes."""
+    backend: str, model: mujoco.MjModel, config: EpisodeConfig, threads: int | None = None, batch: int = CHUNK,
+    mesh: Mesh | None = None,
+):  # fmt: skip
+    """The backend's simulator; MJX compiles one call of ``batch`` episodes (split over ``mesh``)."""
     if backend == "mjx":
         from guided_jax.data.backend_mjx import MjxSimulator
 
-        return MjxSimulator(model, config, batch=batch)
+        return MjxSimulator(model, config, batch=batch, mesh=mesh)
     from guided_jax.data.backend_mujoco import MujocoSimulator
 
     return MujocoSimulator(model, config, threads=threads)
@@ -131,6 +134,7 @@ def generate_dataset(
     threads: int | None = None,
     progress: bool = False,
     on_chunk: Callable[[int], None] | None = None,
+    devices: Devices = None,
 ) -> Dataset:
     """Simulate ``episodes`` stable PD demonstrations of ``robot`` (see ``data.episodes``).
 
@@ -141,6 +145,11 @@ def generate_dataset(
     ``on_chunk(i)`` is called after chunk ``i`` is finished (a hook for progress and tests).
     ``chunk_size`` episodes are simulated at a time; MJX runs each chunk as one compiled call
     (on an H100, 16,384 per call ran 1.9x faster than 4,096: benchmarks/RESULTS.md).
+
+    ``devices`` (MJX only): ``"all"``, a count or a ``jax.sharding.Mesh`` splits each chunk's
+    episodes over the devices (``guided_jax.distributed``; in a multi-host run, over every
+    host, each simulating its own share, process 0 writing the files). The dataset is the same
+    as on one device: episode ``i`` depends only on ``(seed, i)``.
     """
     if isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
@@ -151,10 +160,15 @@ def generate_dataset(
     robot = robot if isinstance(robot, Robot) else load_robot(robot)
     config = config or EpisodeConfig()
     backend = resolve_backend(backend)
+    if devices is not None and backend != "mjx":
+        raise ValueError(f"devices applies to the MJX backend (the {backend} backend uses threads); got backend "
+                         f"{backend!r} with devices={devices!r}")  # fmt: skip
+    mesh = resolve_mesh(devices)
     chunk_size = min(chunk_size, int(episodes))
     model = simulation_model(robot, config)
     out_path = Path(out) if out is not None else None
-    if out_path is not None:
+    main = is_main()  # in a multi-host run only process 0 writes
+    if out_path is not None and main:
         _check_output(out_path)
 
     manifest = {
@@ -166,16 +180,19 @@ def generate_dataset(
         "config": dataclasses.asdict(config),
         "version": __version__,
     }
-    store = _ChunkStore(out_path, manifest) if out_path is not None else None
+    store = _ChunkStore(out_path, manifest) if out_path is not None and main else None
     kept, dropped, total = [], 0, 0
     simulator = None
-    bar = tqdm(total=int(episodes), disable=not progress, unit="ep", desc=f"datagen {robot.name} ({backend})")
+    desc = f"datagen {robot.name} ({backend})"
+    bar = tqdm(total=int(episodes), disable=not (progress and main), unit="ep", desc=desc)
     try:
         index = 0
         while total < episodes:
             chunk = store.load(index) if store else None
+            if jax.process_count() > 1:  # every process must take the same branch: process 0's
+                chunk = _agree_on_chunk(chunk, (chunk_size, config.horizon, robot.dof))
             if chunk is None:
-                simulator = simulator or make_simulator(backend, model, config, threads, batch=chunk_size)
+                simulator = simulator or make_simulator(backend, model, config, threads, batch=chunk_size, mesh=mesh)
                 ids = np.arange(index * chunk_size, (index + 1) * chunk_size)
                 qpos, qvel_max = simulator.simulate(sample_episodes(robot, config, seed, ids))
                 stable = stable_mask(qpos, qvel_max, robot, config)
@@ -226,7 +243,17 @@ def generate_dataset(
     }
     metadata = json.loads(json.dumps(metadata))  # the form it has after a save/load round trip
     dataset = Dataset(padded, _end_effector(robot, joints), robot.name, metadata)
-    if out_path is not None:
+    if out_path is not None and main:
         dataset.save(out_path)
         store.remove()
     return dataset
+
+
+def _agree_on_chunk(chunk, shape):
+    """Process 0's resumed chunk (or ``None``) on every process of a multi-host run."""
+    found = bool(broadcast_from_first(np.int32(chunk is not None)))
+    if not found:
+        return None
+    joints, stable = chunk if chunk is not None else (np.zeros(shape, np.float32), np.zeros(shape[0], bool))
+    joints, stable = broadcast_from_first((joints, stable.astype(np.int32)))
+    return joints, stable.astype(bool)

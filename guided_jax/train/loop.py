@@ -22,8 +22,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.sharding import Mesh
 from tqdm.auto import tqdm
 
+from guided_jax import distributed as dist
 from guided_jax.data.dataset import Dataset, write_atomically
 from guided_jax.model.config import ModelConfig
 from guided_jax.model.io import ModelFormatError, model_like, read_pytree, save_model, write_pytree
@@ -95,8 +97,15 @@ def _mixup(key, x, alpha: float):
     return weight * x + (1 - weight) * x[jax.random.permutation(k2, x.shape[0])]
 
 
-def make_train_step(cfg: TrainConfig, train_x: jax.Array):
-    """The jit-compiled step ``(model, opt_state, lam, step) -> (model, opt_state, lam, metrics)``."""
+def make_train_step(cfg: TrainConfig, train_x: jax.Array, mesh: Mesh | None = None):
+    """The jit-compiled step ``(model, opt_state, lam, step) -> (model, opt_state, lam, metrics)``.
+
+    With ``mesh`` (``guided_jax.distributed``): data parallel. Each step's batch is split along
+    the mesh's ``data`` axis (each process puts only its own rows on its devices), the model,
+    optimiser state and multipliers must be replicated over the mesh (``replicate``), and XLA
+    reduces the gradients across devices. ``step`` is then a Python int, and the batch is the
+    same as without a mesh: the index draw is the same computation, on the host's CPU.
+    """
     optimizer = _optimizer(cfg)
     data_key, noise_key = jax.random.split(jax.random.key(cfg.seed))
     n = train_x.shape[0]
@@ -110,9 +119,7 @@ def make_train_step(cfg: TrainConfig, train_x: jax.Array):
         loss = lam.rec * rec * n_rec + lam.kl * kl * n_kl  # totals: equal multipliers give the ELBO
         return loss, (rec, kl)
 
-    @eqx.filter_jit
-    def step_fn(model: TrajectoryModel, opt_state, lam: Multipliers, step):
-        x = train_x[_batch_indices(data_key, step, n, cfg.batch_size)]
+    def update(model: TrajectoryModel, opt_state, lam: Multipliers, x, step):
         key = jax.random.fold_in(noise_key, step)
         if cfg.mixup:
             x = _mixup(jax.random.fold_in(key, 1), x, cfg.mixup_alpha)
@@ -126,7 +133,50 @@ def make_train_step(cfg: TrainConfig, train_x: jax.Array):
         )  # fmt: skip
         return eqx.tree_at(lambda m: m.cvae, model, cvae), opt_state, lam, {"loss": loss, "rec": rec, "kl": kl}
 
-    return optimizer, step_fn
+    @eqx.filter_jit
+    def step_fn(model: TrajectoryModel, opt_state, lam: Multipliers, step):
+        return update(model, opt_state, lam, train_x[_batch_indices(data_key, step, n, cfg.batch_size)], step)
+
+    if mesh is None:
+        return optimizer, step_fn
+    return optimizer, _data_parallel(cfg, update, np.asarray(train_x), mesh)
+
+
+def _data_parallel(cfg: TrainConfig, update, train_x: np.ndarray, mesh: Mesh):
+    """``update`` on batches split along ``data``; parameters and outputs replicated."""
+    n, batch = train_x.shape[0], min(cfg.batch_size, train_x.shape[0])
+    if batch % dist.mesh_size(mesh):
+        raise ValueError(f"batch_size {batch} must be a multiple of the {dist.mesh_size(mesh)} devices of the mesh")
+    rows, per_epoch = dist.process_rows(mesh, batch), max(n // batch, 1)
+    cpu = jax.local_devices(backend="cpu")[0]
+    with jax.default_device(cpu):
+        data_key = jax.random.split(jax.random.key(cfg.seed))[0]  # as in make_train_step
+        permutation = jax.jit(lambda epoch: jax.random.permutation(jax.random.fold_in(data_key, epoch), n))
+    cache: dict[int, np.ndarray] = {}
+
+    def indices(step: int) -> np.ndarray:  # = _batch_indices(data_key, step, n, batch), one epoch cached
+        epoch = step // per_epoch
+        if epoch not in cache:
+            cache.clear()
+            with jax.default_device(cpu):
+                cache[epoch] = np.asarray(permutation(epoch))
+        start = (step % per_epoch) * batch
+        return cache[epoch][start : start + batch]
+
+    whole = dist.replicated(mesh)
+
+    @eqx.filter_jit
+    def sharded_step(model, opt_state, lam, x, step):
+        out = update(model, opt_state, lam, jax.lax.with_sharding_constraint(x, dist.data_sharding(mesh)), step)
+        arrays, static = eqx.partition(out, eqx.is_array)
+        return eqx.combine(jax.lax.with_sharding_constraint(arrays, whole), static)
+
+    def step_fn(model: TrajectoryModel, opt_state, lam: Multipliers, step: int):
+        step = int(step)
+        x = dist.shard_rows(train_x[indices(step)[rows]], mesh, batch)  # this process's rows only
+        return sharded_step(model, opt_state, lam, x, jnp.asarray(step, jnp.int32))
+
+    return step_fn
 
 
 def _ckpt_header(model_header: dict, cfg: TrainConfig, step: int, best: float) -> dict:
@@ -150,6 +200,7 @@ def train(
     on_eval: Callable[[dict[str, Any]], None] | None = None,
     metadata: dict[str, Any] | None = None,
     max_seconds: float | None = None,
+    devices: dist.Devices = None,
 ) -> TrajectoryModel:
     """Train a CVAE on ``data`` (a Dataset, split by ``split``; or ``(train, val)`` arrays in
     physical units, (N, T, d), described by ``metadata``) and return the best model on
@@ -160,8 +211,15 @@ def train(
     ``max_seconds`` (wall clock of this call) ends the run early at an evaluation, checkpointed:
     rerunning resumes it. Batches depend only on (seed, step), so a run cut this way and resumed
     equals an uninterrupted one.
+
+    ``devices``: ``"all"``, a count or a ``jax.sharding.Mesh`` trains data parallel
+    (``make_train_step``; ``batch_size`` a multiple of the device count); the parameters after
+    each step equal those on one device up to float32 summation order. In a multi-host run
+    (``guided_jax.distributed.initialize``) every process calls ``train`` with the same data
+    and ``out`` on storage all hosts see; process 0 writes the files.
     """
     cfg = train_config.resolved(space)
+    mesh = dist.resolve_mesh(devices)
     if isinstance(data, Dataset):
         train_set, val_set, _ = data.split(*split)
         train_np, val_np = space_array(train_set, space), space_array(val_set, space)
@@ -181,23 +239,28 @@ def train(
 
     model = init_model(model_config, space=space, robot=robot or "unknown", normalizer=Normalizer.fit(train_np),
                        key=jax.random.key(cfg.seed))  # fmt: skip
-    optimizer, step_fn = make_train_step(cfg, jnp.asarray(train_np, jnp.float32))
+    train_x = jnp.asarray(train_np, jnp.float32) if mesh is None else np.asarray(train_np, np.float32)
+    optimizer, step_fn = make_train_step(cfg, train_x, mesh)
     opt_state = optimizer.init(eqx.filter(model.cvae, eqx.is_array))
     lam, step, best = init_multipliers(), 0, math.inf
     model_header = {"config": model_config.to_dict(), "space": space, "robot": model.robot}
     if ckpt_path.exists():
         header, (model, opt_state, lam) = _load_checkpoint(ckpt_path, model_header, cfg, (model, opt_state, lam))
         step, best = header["step"], header["best"]
-        _truncate_log(log_path, step)
+        if dist.is_main():
+            _truncate_log(log_path, step)
 
     val_x = jnp.asarray(val_np, jnp.float32)
+    if mesh is not None:
+        model, opt_state, lam, val_x = dist.replicate((model, opt_state, lam, val_x), mesh)
     eval_x = val_x[: cfg.eval_size]
-    bar = tqdm(total=cfg.steps, initial=step, disable=not progress, unit="step", desc=f"train {out.name}")
+    bar = tqdm(total=cfg.steps, initial=step, disable=not (progress and dist.is_main()), unit="step",
+               desc=f"train {out.name}")  # fmt: skip
     window: list[dict] = []
     started = time.perf_counter()
     try:
         while step < cfg.steps:
-            model, opt_state, lam, metrics = step_fn(model, opt_state, lam, jnp.asarray(step))
+            model, opt_state, lam, metrics = step_fn(model, opt_state, lam, jnp.asarray(step) if mesh is None else step)
             step += 1
             window.append(metrics)
             bar.update(1)
@@ -221,18 +284,22 @@ def train(
                     raise FloatingPointError(f"training diverged at step {step}: loss {record['loss']}")
                 if val_nll < best:
                     best = val_nll
-                    save_model(best_path, model, extra={**extra, "step": step, "val_nll": val_nll,
-                                                         "train_config": _jsonable(cfg)})  # fmt: skip
-                write_pytree(ckpt_path, _ckpt_header(model_header, cfg, step, best), (model, opt_state, lam))
-                with open(log_path, "a") as log:
-                    log.write(json.dumps(record) + "\n")
+                    if dist.is_main():
+                        save_model(best_path, model, extra={**extra, "step": step, "val_nll": val_nll,
+                                                             "train_config": _jsonable(cfg)})  # fmt: skip
+                if dist.is_main():
+                    write_pytree(ckpt_path, _ckpt_header(model_header, cfg, step, best), (model, opt_state, lam))
+                    with open(log_path, "a") as log:
+                        log.write(json.dumps(record) + "\n")
                 bar.set_postfix(rec=f"{record['rec']:.3f}", kl=f"{record['kl']:.3f}", val=f"{val_nll:.1f}")
                 if on_eval:
                     on_eval(record)
-                if max_seconds is not None and time.perf_counter() - started > max_seconds:
+                stop = max_seconds is not None and time.perf_counter() - started > max_seconds
+                if bool(dist.broadcast_from_first(np.int32(stop))):  # process 0's clock decides for all
                     break
     finally:
         bar.close()
+    dist.barrier("guided_jax.train: best model written")
     from guided_jax.model.io import load_model
 
     return load_model(best_path)
