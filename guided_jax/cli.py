@@ -81,6 +81,19 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _experiment(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from guided_jax.experiments import EXPERIMENTS, run_experiment
+
+    for name in EXPERIMENTS if args.name == "all" else (args.name,):
+        results = run_experiment(name, Path(args.out) / name, quick=args.quick, seed=args.seed, problems=args.problems)
+        print(json.dumps(results, indent=1, default=float))
+        print(f"wrote {Path(args.out) / name}/results.json and figures ({results['seconds']:.0f} s)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from guided_jax import __version__
     from guided_jax.data import BACKENDS
@@ -132,6 +145,16 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0, help="seed of the demonstrations and of the samples")
     demo.add_argument("--no-execute", dest="execute", action="store_false", help="skip the simulated execution")
     demo.set_defaults(run=_demo)
+
+    from guided_jax.experiments import EXPERIMENTS
+
+    experiment = commands.add_parser("experiment", help="run one experiment of paper §IV: PNG figures, results.json")
+    experiment.add_argument("name", choices=EXPERIMENTS + ("all",))
+    experiment.add_argument("--out", default="experiments/out", help="results land in OUT/NAME/")
+    experiment.add_argument("--quick", action="store_true", help="fewer problems: minutes on a 2-core CPU")
+    experiment.add_argument("--problems", type=_positive_int, default=None, help="test problems (overrides --quick)")
+    experiment.add_argument("--seed", type=int, default=0)
+    experiment.set_defaults(run=_experiment)
     return parser
 
 
