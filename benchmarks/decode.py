@@ -1,6 +1,7 @@
-"""Decoding latency and throughput (paper config, untrained weights; speed does not depend on them).
+"""Decoding latency and throughput (untrained weights; speed does not depend on them).
 
-    python benchmarks/decode.py                  # CPU: every row
+    python benchmarks/decode.py                  # CPU: every row, compact config (the shipped models)
+    python benchmarks/decode.py --config paper   # the paper's 10 layers of 8 heads x 2
     python benchmarks/decode.py --batch 1024     # also vmapped generate over many goals
 
 Rows: ``stream_step`` per setpoint (beam 1; beam 25 with 3 sphere obstacles); ``generate``
@@ -25,6 +26,7 @@ import numpy as np
 
 from guided_jax.decode import Constraints, generate, mean_path, stream_init, stream_step
 from guided_jax.model import init_model, named_config
+from guided_jax.model.config import CONFIGS
 from guided_jax.train.evaluate import greedy_decode
 
 
@@ -40,7 +42,8 @@ def _median_ms(fn, repeat: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", default="paper")
+    parser.add_argument("--config", default="compact", choices=sorted(CONFIGS),
+                        help="model config (default compact: what the pretrained models use)")  # fmt: skip
     parser.add_argument("--repeat", type=int, default=20)
     parser.add_argument("--batch", type=int, default=0, help="goals for the vmapped row (0: skip)")
     parser.add_argument("--json", default="benchmarks/out/decode.json")

@@ -32,9 +32,6 @@ VELOCITY_BOUND, ACCELERATION_BOUND = 0.05, 0.02  # m per step and per step² (pa
 VIA_OFFSET = 0.10  # m off the unguided path, half way along it
 OBSTACLE_RADIUS = 0.05  # m
 OBSTACLE_FRACTIONS = (1 / 3, 2 / 3)  # where spheres sit on the unguided path, as fractions of its length
-# Beam-search penalty gamma (m⁻²): gamma (r² - d²) must outweigh log-density differences of a few nats for
-# centimetre penetrations of a 5 cm sphere; the library default 1e3 gives 0.9 nats for 1 cm, too little.
-OBSTACLE_WEIGHT = 1e5
 BEAM_SIZE, BEAM_TEMPERATURE = 25, 2.0
 SHAPES = dict(max_via=1, max_obstacles=len(OBSTACLE_FRACTIONS))  # one shape: every scenario shares a compilation
 
@@ -142,7 +139,7 @@ def scenarios(demo: np.ndarray, prior_path: np.ndarray, beam_size: int = BEAM_SI
     centers, radii = obstacles_on(prior_path)
     make = lambda **kw: Constraints.create(3, **SHAPES, **kw)  # noqa: E731
     v, a = VELOCITY_BOUND, ACCELERATION_BOUND
-    spheres = make(obstacle_centers=centers, obstacle_radii=radii, obstacle_weight=OBSTACLE_WEIGHT)
+    spheres = make(obstacle_centers=centers, obstacle_radii=radii)
     return [
         Scenario("demonstration posterior", (), make(), demo=demo),
         Scenario("position cuboid", ("position",), make(position=position_box(prior_path))),

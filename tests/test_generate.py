@@ -220,14 +220,17 @@ def test_beam_scores_are_monotone_in_the_penalty(model):
         return np.asarray(norm.decode(cand[0])), np.asarray(logp[0]), np.asarray(total[0])
 
     cand, logp, _ = totals(0.0, 1.0)
-    distance = np.linalg.norm(cand - np.asarray(norm.decode(mean)), axis=-1)
-    radius = float(np.median(distance))  # half the candidates inside the sphere
-    inside = distance < radius
-    scores = [totals(w, radius)[2] for w in (0.0, 1.0, 10.0, 100.0, 1000.0)]
+    # the penalty sees the swept step start -> candidate: its distance to the sphere's centre
+    centre, a = np.asarray(norm.decode(mean)), np.asarray(start)
+    t = np.clip((cand - a) @ (centre - a) / np.maximum(((cand - a) ** 2).sum(-1), 1e-12), 0, 1)
+    distance = np.linalg.norm(a + t[:, None] * (cand - a) - centre, axis=-1)
+    radius = float(np.median(distance))  # half the candidates' steps enter the sphere
+    inside, outside = distance < 0.8 * radius, distance > 1.01 * radius  # clear of float32 rounding at the rim
+    scores = [totals(w, radius)[2] for w in (0.0, 10.0, 100.0, 1000.0, 1e4)]
     np.testing.assert_allclose(scores[0], -1.5 + logp, rtol=1e-6)  # no penalty: beam score + log-density
     for lighter, heavier in zip(scores, scores[1:]):
         assert (heavier[inside] < lighter[inside]).all()
-        np.testing.assert_array_equal(heavier[~inside], lighter[~inside])
+        np.testing.assert_array_equal(heavier[outside], lighter[outside])
 
 
 BAD_CALLS = [
@@ -275,3 +278,16 @@ def test_streaming_names_bad_arguments(model):
         gj.stream_step(m, state, observed=jnp.array([0.0, jnp.nan, 0.0]))
     with pytest.raises(ValueError, match=r"constraints\[0\] \(VelocityBounds\).lower has shape"):
         gj.stream_step(m, state, [gj.VelocityBounds([-1.0, -1.0], 1.0)])
+
+
+def test_batched_obstacle_penalty_equals_the_per_point_penalty():
+    from guided_jax.decode.beam import _penalty
+
+    cons = Constraints.create(3, obstacle_centers=[[0.1, 0.0, 0.2], [0.0, 0.3, -0.1]], obstacle_radii=[0.3, 0.2],
+                              obstacle_weight=100.0, max_obstacles=3)  # fmt: skip
+    points = 0.3 * jax.random.normal(jax.random.key(21), (4, 5, 3))
+    previous = 0.3 * jax.random.normal(jax.random.key(22), (4, 3))
+    per_beam = jax.vmap(cons.obstacles.penalty, in_axes=(0, None))
+    reference = jax.vmap(per_beam)(points, previous)
+    assert (np.asarray(reference) > 0).any()
+    np.testing.assert_allclose(_penalty(cons.obstacles, points, previous), reference, rtol=1e-5, atol=1e-6)

@@ -62,3 +62,16 @@ def test_constraints_change_mid_motion_without_recompiling(model):
             compiled = _step._cache_size()
     assert np.abs(np.diff(points[2:], axis=0)).max() <= 0.01 + 1e-6
     assert _step._cache_size() == compiled  # new constraint values, same program
+
+
+def test_stream_step_under_jit_equals_the_bound_model(model):
+    """A concrete model is bound into the compiled step as constants; a traced one is an argument."""
+    import equinox as eqx
+
+    m, data = model
+    start, goal = jnp.asarray(data.ee[3, 0]), jnp.asarray(data.ee[3, -1])
+    cons = Constraints.create(3, velocity=(-0.08, 0.08))
+    state = stream_init(m, start, goal, key=jax.random.key(4), beam_size=3, horizon=H)
+    eager = stream_step(m, state, cons)[1]
+    traced = eqx.filter_jit(lambda mm, st: stream_step(mm, st, cons)[1])(m, state)
+    np.testing.assert_allclose(traced, eager, rtol=1e-6, atol=1e-7)

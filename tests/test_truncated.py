@@ -51,3 +51,38 @@ def test_scaled_and_shifted_per_dimension():
     assert ((x >= np.asarray(lower)) & (x <= np.asarray(upper))).all()
     expected = truncated_normal_mean(mean, std, lower, upper)
     np.testing.assert_allclose(x.mean(0), expected, rtol=0.02, atol=0.01)
+
+
+def _float64_quantile(log_p):
+    """x with log Phi(x) = log_p by float64 Newton's method (the reference)."""
+    from scipy.special import log_ndtr as log_ndtr64
+    from scipy.special import ndtri as ndtri64
+
+    x = ndtri64(np.exp(np.maximum(log_p, -700.0)))
+    for _ in range(60):
+        log_cdf = log_ndtr64(x)
+        x = x - (log_cdf - log_p) / np.exp(-0.5 * x**2 - 0.5 * np.log(2 * np.pi) - log_cdf)
+    return x
+
+
+def test_quantile_is_float32_accurate_above_and_in_the_deep_tail():
+    from guided_jax.decode.truncated import _quantile
+
+    log_p = -np.concatenate([np.geomspace(0.6931, 29.99, 4000), np.geomspace(30.0, 2000.0, 1000)]).astype(np.float32)
+    x = np.asarray(jax.jit(_quantile)(jnp.asarray(log_p)), np.float64)
+    truth = _float64_quantile(log_p.astype(np.float64))
+    assert (np.abs(x - truth) / np.maximum(np.abs(truth), 1.0)).max() < 1e-6
+
+
+def test_deep_tail_elements_do_not_change_the_others():
+    """Newton runs (lax.cond) only when some element is in the deep tail; the rest are equal."""
+    lower = jnp.array([-1.0, 0.5, -INF, 1.5, -0.2])
+    upper = jnp.array([1.0, 2.0, -1.0, INF, 40.0])
+    key = jax.random.key(7)
+    u = jax.random.uniform(key, (5,), minval=1e-7, maxval=1.0)
+    from guided_jax.decode.truncated import truncated_from_uniform
+
+    near = jax.jit(truncated_from_uniform)(u, lower, upper)
+    with_tail = jax.jit(truncated_from_uniform)(jnp.append(u, 0.3), jnp.append(lower, 40.0), jnp.append(upper, 41.0))
+    np.testing.assert_array_equal(near, with_tail[:5])
+    assert 40.0 <= float(with_tail[5]) <= 41.0

@@ -2,7 +2,10 @@
 
 S beams each propose S candidates from their guided (tempered, bounded, via-point) predictive;
 each candidate's total score is its beam's score plus the candidate's log-density under the
-model's predictive, minus the obstacle penalty ``gamma * sum max(delta² - |ee - o|², 0)``.
+model's predictive, minus the obstacle penalty ``gamma * sum max(delta² - d², 0)``, d the
+distance from the sphere's centre o to the end effector's step (the segment from the beam's last
+position to the candidate: paper §II-E's |ee - o| for a step that ends nearest to o, and a step
+that would jump through a sphere between two samples outside it is penalised too).
 The top S of the S × S extensions continue: one ``top_k`` over the flattened axis and one
 gather of every state array (the KV caches included) by the parents' indices. With S = 1 and
 no obstacles it draws exactly what plain sampling draws with the same key (tested).
@@ -14,14 +17,28 @@ import functools
 
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, Float
 
-from guided_jax.decode.cache import decode_step, init_cache
+from guided_jax.decode.cache import decode_beams, init_cache, select_beams, tile_beams
 from guided_jax.decode.constraints import Constraints
-from guided_jax.decode.generate import GenerateResult, _end_effector, _guided_sample, _normalised, _satisfaction
+from guided_jax.decode.generate import GenerateResult, _end_effector, _guided, _guided_draw, _normalised, _satisfaction
+from guided_jax.decode.truncated import uniform
 from guided_jax.model.trained import TrajectoryModel
 from guided_jax.train.losses import gaussian_nll
 
 NEG = -1e30  # score of candidates that must never win (large negative, not -inf: no NaN)
+
+
+def candidate_draws(keys, d: int):
+    """The uniform draws (B, R, d) of candidates with ``keys`` (B, R) (``truncated.uniform``)."""
+    return jax.vmap(jax.vmap(lambda k: uniform(k, (d,))))(keys)
+
+
+def step_draws(key, beams: int, candidates: int, d: int):
+    """The draws (beams, candidates, d) of one beam-search step from its key: drawn for every
+    step before the scan, where one batched threefry costs far less than one per step."""
+    keys = key[None, None] if beams * candidates == 1 else jax.random.split(key, beams * candidates)
+    return candidate_draws(keys.reshape(beams, candidates), d)
 
 
 def score_candidates(keys, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics):
@@ -31,17 +48,38 @@ def score_candidates(keys, mean, std, x_t, x_prev, score, j, ncons, cons, norm, 
     Returns candidates (B, R, d), feasibility (B, R), their log-density under the model's
     predictive (B, R), and beam score + log-density - obstacle penalty (B, R).
     """
+    u = candidate_draws(keys, mean.shape[-1])
+    return score_draws(u, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics)
 
-    def propose(key, mean, std, x_t, x_prev):
-        return _guided_sample(key, mean, std, x_t, x_prev, j, ncons, norm.scale, temperature)
 
-    def penalty(x):  # x (d,) normalised -> obstacle penalty of the end effector
-        return cons.obstacles.penalty(_end_effector(norm.decode(x)[None], kinematics)[0])
+def score_draws(u, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics):
+    """:func:`score_candidates` from the candidates' uniform draws ``u`` (B, R, d)."""
 
-    per_beam = jax.vmap(propose, in_axes=(0, None, None, None, None))
-    cand, ok = jax.vmap(per_beam)(keys, mean, std, x_t, x_prev)
+    def guided(mean, std, x_t, x_prev):
+        return _guided(mean, std, x_t, x_prev, j, ncons, norm.scale, temperature)
+
+    def end_effector(x):  # x (d,) normalised -> (3,) end-effector position (m)
+        return _end_effector(norm.decode(x)[None], kinematics)[0]
+
+    g = jax.vmap(guided)(mean, std, x_t, x_prev)  # per beam (B, d): shared by its R candidates
+    cand = _guided_draw(u, jax.tree.map(lambda a: a[:, None], g))  # all B x R at once: no vmap
+    ok = jnp.broadcast_to(g.feasible[:, None], u.shape[:2])
     cand_logp = -gaussian_nll(cand, mean[:, None], std[:, None]).sum(-1)
-    return cand, ok, cand_logp, score[:, None] + cand_logp - jax.vmap(jax.vmap(penalty))(cand)
+    penalty = _penalty(cons.obstacles, jax.vmap(jax.vmap(end_effector))(cand), jax.vmap(end_effector)(x_t))
+    return cand, ok, cand_logp, score[:, None] + cand_logp - penalty
+
+
+def _penalty(spheres, points: Float[Array, "B R 3"], previous: Float[Array, "B 3"]) -> Float[Array, "B R"]:
+    """``Spheres.penalty(point, previous)`` of every candidate at once: the swept step from each
+    beam's last end-effector position ``previous`` to its candidates ``points``. Sums over x, y, z
+    are three adds (the same sums), not size-3 reductions, which XLA's CPU backend runs slowly."""
+    a = previous[:, None, None, :]  # (B, 1, 1, 3)
+    ab, ac = points[..., None, :] - a, spheres.center - a  # (B, R, 1, 3), (B, 1, O, 3)
+    dot = lambda u, v: u[..., 0] * v[..., 0] + u[..., 1] * v[..., 1] + u[..., 2] * v[..., 2]  # noqa: E731
+    t = jnp.clip(dot(ac, ab) / jnp.maximum(dot(ab, ab), 1e-12), 0.0, 1.0)  # (B, R, O)
+    diff = ac - t[..., None] * ab  # centre minus its nearest point on the segment
+    depth = jnp.square(spheres.radius) - dot(diff, diff)
+    return jnp.sum(jnp.where(spheres.active, spheres.weight * jnp.maximum(depth, 0.0), 0.0), axis=-1)
 
 
 @functools.partial(jax.jit, static_argnames=("horizon", "beams"))
@@ -54,7 +92,7 @@ def beam_generate(
     ncons = _normalised(cons, norm.mean, norm.scale)
     cache, mean, std = init_cache(decoder, z, s, g, horizon, horizon)
     tile = lambda a: jnp.broadcast_to(a, (S, *jnp.shape(a)))  # noqa: E731
-    cache, mean, std = jax.tree.map(tile, cache), tile(mean), tile(std)
+    cache, mean, std = tile_beams(cache, S), tile(mean), tile(std)
     x_t = x_prev = tile(s)
     score, logp = jnp.zeros(S), jnp.zeros(S)
     body = jnp.zeros((S, horizon - 2, s.shape[0]))
@@ -62,27 +100,26 @@ def beam_generate(
 
     def step(state, inputs):
         cache, mean, std, x_t, x_prev, score, logp, body, feasible = state
-        j, k = inputs
-        keys = k[None, None] if S == 1 else jax.random.split(k, S * S).reshape(S, S)
-        cand, cand_ok, cand_logp, total = score_candidates(
-            keys, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics
+        j, u = inputs
+        cand, cand_ok, cand_logp, total = score_draws(
+            u, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics
         )  # (S, S, d), (S, S), (S, S), (S, S)
         first = (j == 1) & (jnp.arange(S) > 0)  # all beams start equal: only beam 0 proposes
         total = jnp.where(first[:, None], NEG, total).reshape(-1)
         top_score, index = jax.lax.top_k(total, S)
         parent = index // S
         x = cand.reshape(-1, cand.shape[-1])[index]
-        cache = jax.tree.map(lambda a: a[parent], cache)
+        cache = select_beams(cache, parent)
         body = body[parent].at[:, j - 1].set(x)
         logp = logp[parent] + cand_logp.reshape(-1)[index]
         feasible = feasible[parent] & cand_ok.reshape(-1)[index]
-        cache, mean, std = jax.vmap(decode_step, in_axes=(None, 0, 0))(decoder, cache, x)
+        cache, mean, std = decode_beams(decoder, cache, x)
         return (cache, mean, std, x, x_t[parent], top_score, logp, body, feasible), None
 
     steps = jnp.arange(1, horizon - 1)
-    keys = jax.random.split(key, horizon - 2)
+    draws = jax.vmap(lambda k: step_draws(k, S, S, s.shape[0]))(jax.random.split(key, horizon - 2))
     state = (cache, mean, std, x_t, x_prev, score, logp, body, feasible)
-    (_, _, _, _, _, score, logp, body, feasible), _ = jax.lax.scan(step, state, (steps, keys))
+    (_, _, _, _, _, score, logp, body, feasible), _ = jax.lax.scan(step, state, (steps, draws))
     best = jnp.argmax(score)
     traj = norm.decode(jnp.concatenate([s[None], body[best], g[None]]))
     sat = _satisfaction(traj, cons, kinematics)._replace(feasible=feasible[best])

@@ -63,7 +63,7 @@ import jax
 import jax.numpy as jnp
 
 from guided_jax.decode.beam import NEG, score_candidates
-from guided_jax.decode.cache import decode_step, init_cache
+from guided_jax.decode.cache import decode_beams, init_cache, select_beams, tile_beams
 from guided_jax.decode.constraints import Constraints
 from guided_jax.decode.generate import GenerateResult, _normalised, _satisfaction, _via_reached
 from guided_jax.model.trained import TrajectoryModel
@@ -99,7 +99,7 @@ def cbs_generate(
     via, n_via = cons.via, cons.via.active.sum()
     cache, mean, std = init_cache(decoder, z, s, g, horizon, horizon)
     tile = lambda a: jnp.broadcast_to(a, (S, *jnp.shape(a)))  # noqa: E731
-    cache, mean, std = jax.tree.map(tile, cache), tile(mean), tile(std)
+    cache, mean, std = tile_beams(cache, S), tile(mean), tile(std)
     x_t = x_prev = tile(s)
     score, logp = jnp.zeros(S), jnp.zeros(S)
     body = jnp.zeros((S, horizon - 2, s.shape[0]))
@@ -131,13 +131,13 @@ def cbs_generate(
         index, alive = _bank_select(total.reshape(-1), bank.reshape(-1), valid.reshape(-1), banks, S)
         parent = index // R
         x = cand.reshape(-1, cand.shape[-1])[index]
-        cache = jax.tree.map(lambda a: a[parent], cache)
+        cache = select_beams(cache, parent)
         body = body[parent].at[:, j - 1].set(x)
         score = jnp.where(alive, total.reshape(-1)[index], NEG)
         logp = logp[parent] + cand_logp.reshape(-1)[index]
         feasible = feasible[parent] & cand_ok.reshape(-1)[index]
         met = cand_met.reshape(-1, V)[index]
-        cache, mean, std = jax.vmap(decode_step, in_axes=(None, 0, 0))(decoder, cache, x)
+        cache, mean, std = decode_beams(decoder, cache, x)
         return (cache, mean, std, x, x_t[parent], score, logp, body, feasible, met, alive), None
 
     steps = jnp.arange(1, horizon - 1)

@@ -31,6 +31,9 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 VIA_METHODS = ("bridge", "gaussian")
+# Beam-search penalty gamma (m^-2) of a sphere: gamma (r² - d²) must outweigh log-density differences of a
+# few nats for centimetre penetrations of a 5 cm sphere (1e3 gives 0.9 nats for 1 cm; 1e5 gives 90).
+DEFAULT_OBSTACLE_WEIGHT = 1e5
 
 
 def _is_concrete(*values) -> bool:
@@ -204,7 +207,7 @@ class SphereObstacles(eqx.Module):
     radii: Float[Array, " O"]
     weight: Float[Array, ""]
 
-    def __init__(self, centers, radii, weight=1000.0):
+    def __init__(self, centers, radii, weight=DEFAULT_OBSTACLE_WEIGHT):
         centers = _floats(centers, "SphereObstacles.centers")
         self.centers = centers[None] if centers.ndim == 1 else centers
         radii = _floats(radii, "SphereObstacles.radii")
@@ -327,10 +330,20 @@ class Spheres(eqx.Module):
         if (weight < 0).any():
             raise ValueError(f"obstacle weight must be non-negative, got {weight.tolist()}")
 
-    def penalty(self, point: Float[Array, " 3"]) -> Float[Array, ""]:
-        """``sum_o gamma_o * max(radius_o² - |point - center_o|², 0)`` (0 outside every sphere)."""
-        depth = jnp.square(self.radius) - jnp.sum(jnp.square(point - self.center), axis=-1)
+    def penalty(self, point: Float[Array, " 3"], previous: Float[Array, " 3"] | None = None) -> Float[Array, ""]:
+        """``sum_o gamma_o * max(radius_o² - d_o², 0)`` (0 outside every sphere), where d_o is the
+        distance from ``center_o`` to ``point`` (paper §II-E) or, given the ``previous`` sample, to
+        the segment ``previous -> point`` (the swept step: a step may not jump through a sphere)."""
+        nearest = point if previous is None else nearest_on_segment(previous, point, self.center)
+        depth = jnp.square(self.radius) - jnp.sum(jnp.square(nearest - self.center), axis=-1)
         return jnp.sum(jnp.where(self.active, self.weight * jnp.maximum(depth, 0.0), 0.0))
+
+
+def nearest_on_segment(a: Float[Array, "*B 3"], b: Float[Array, "*B 3"], c: Float[Array, "*B 3"]) -> Array:
+    """The point of the segment ``a -> b`` nearest to ``c`` (broadcasting over leading axes)."""
+    ab, ac = b - a, c - a
+    t = jnp.sum(ac * ab, axis=-1, keepdims=True) / jnp.maximum(jnp.sum(ab * ab, axis=-1, keepdims=True), 1e-12)
+    return a + jnp.clip(t, 0.0, 1.0) * ab
 
 
 def _count(requested, present: int, name: str) -> int:
@@ -470,7 +483,7 @@ class Constraints(eqx.Module):
         max_via: int | None = None,
         obstacle_centers=None,
         obstacle_radii=None,
-        obstacle_weight: float = 1000.0,
+        obstacle_weight: float = DEFAULT_OBSTACLE_WEIGHT,
         max_obstacles: int | None = None,
     ) -> "Constraints":
         """Bounds as ``(lower, upper)`` pairs (scalars or (d,) arrays, physical units; per

@@ -20,8 +20,8 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from guided_jax.decode.cache import decode_step, init_cache
-from guided_jax.decode.constraints import Box, Constraints, as_constraints
-from guided_jax.decode.truncated import truncated_normal
+from guided_jax.decode.constraints import Box, Constraints, as_constraints, nearest_on_segment
+from guided_jax.decode.truncated import truncated_from_uniform, uniform
 from guided_jax.model.trained import TrajectoryModel
 from guided_jax.train.losses import gaussian_nll
 
@@ -33,13 +33,13 @@ class Satisfaction(NamedTuple):
     velocity: Bool[Array, ""]
     acceleration: Bool[Array, ""]
     via: Bool[Array, ""]
-    obstacles: Bool[Array, ""]  # the end effector stays outside every sphere
+    obstacles: Bool[Array, ""]  # the end effector's path (samples and the segments between) stays outside every sphere
     feasible: Bool[Array, ""]  # False if some step's bounds had an empty intersection
     worst_position: Float[Array, ""]
     worst_velocity: Float[Array, ""]
     worst_acceleration: Float[Array, ""]
     worst_via: Float[Array, ""]
-    worst_obstacle: Float[Array, ""]  # deepest penetration of a sphere (m)
+    worst_obstacle: Float[Array, ""]  # deepest penetration of a sphere by a segment of the path (m)
 
 
 class GenerateResult(NamedTuple):
@@ -75,8 +75,20 @@ def _via_factor(cons: Constraints, scale, j, x_t):
     return mean, jnp.where(upcoming.any(), var, jnp.inf)
 
 
-def _guided_sample(key, mean, std, x_t, x_prev, j, cons: Constraints, scale, temperature):
-    """One guided sample x_j (normalised), whether its bounds were feasible."""
+class Guided(NamedTuple):
+    """The guided predictive of one step, per dimension (d,) (normalised units): the
+    via-point product ``mean``/``std`` (std 0: the via point itself), the bounds' interval,
+    and whether it was non-empty (scalar)."""
+
+    mean: Float[Array, " d"]
+    std: Float[Array, " d"]
+    lower: Float[Array, " d"]
+    upper: Float[Array, " d"]
+    feasible: Bool[Array, ""]
+
+
+def _guided(mean, std, x_t, x_prev, j, cons: Constraints, scale, temperature) -> Guided:
+    """The guided predictive of sample x_j from the model's ``mean``/``std`` (d,)."""
     std = std * temperature
     via_mean, via_var = _via_factor(cons, scale, j, x_t)
     exact = via_var == 0.0
@@ -93,11 +105,16 @@ def _guided_sample(key, mean, std, x_t, x_prev, j, cons: Constraints, scale, tem
     feasible = (lower <= upper).all()
     compromise = 0.5 * (lower + upper)  # empty interval: the middle of the two violated bounds
     lower, upper = jnp.where(lower <= upper, lower, compromise), jnp.where(lower <= upper, upper, compromise)
-    safe_std = jnp.where(post_std > 0, post_std, 1.0)
-    sampled = truncated_normal(key, post_mean, safe_std, lower, upper)
-    x = jnp.where(post_std > 0, sampled, jnp.clip(post_mean, lower, upper))
-    x = jnp.where(lower == upper, lower, x)
-    return x, feasible
+    return Guided(post_mean, post_std, lower, upper, feasible)
+
+
+def _guided_draw(u: Float[Array, "... d"], g: Guided) -> Float[Array, "... d"]:
+    """Samples of the guided predictive ``g`` ((d,) fields, or any shape broadcasting with
+    ``u``) from uniform draws ``u`` (``truncated.uniform``): one array, no vmap needed."""
+    safe_std = jnp.where(g.std > 0, g.std, 1.0)
+    z = truncated_from_uniform(u, (g.lower - g.mean) / safe_std, (g.upper - g.mean) / safe_std)
+    x = jnp.where(g.std > 0, g.mean + safe_std * z, jnp.clip(g.mean, g.lower, g.upper))
+    return jnp.where(g.lower == g.upper, g.lower, x)
 
 
 def _end_effector(traj, kinematics):
@@ -128,8 +145,9 @@ def _satisfaction(traj, cons: Constraints, kinematics=None, tolerance: float = V
     worst = [excess(traj, cons.position), excess(velocity, cons.velocity), excess(accel, cons.acceleration), via_error]
     ok = [w <= tolerance for w in worst[:3]] + [via_ok]
     obs = cons.obstacles
-    ee = _end_effector(traj, kinematics)
-    distance = jnp.linalg.norm(ee[:, None, :] - obs.center[None], axis=-1)  # (T, O)
+    ee = _end_effector(traj, kinematics)  # (T, 3); every step's segment ee[t] -> ee[t + 1] is checked
+    nearest = nearest_on_segment(ee[:-1, None], ee[1:, None], obs.center[None])  # (T - 1, O, 3)
+    distance = jnp.linalg.norm(nearest - obs.center[None], axis=-1)  # (T - 1, O)
     depth = jnp.where(obs.active[None], obs.radius[None] - distance, 0.0).max(initial=0.0)
     depth = jnp.maximum(depth, 0.0)
     return Satisfaction(*ok, depth <= 0.0, jnp.asarray(True), *worst, depth)
@@ -155,15 +173,16 @@ def plain_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, 
 
     def step(carry, inputs):
         cache, mean, std, x_t, x_prev = carry
-        j, k = inputs
-        x, feasible = _guided_sample(k, mean, std, x_t, x_prev, j, ncons, norm.scale, temperature)
+        j, u = inputs
+        guided = _guided(mean, std, x_t, x_prev, j, ncons, norm.scale, temperature)
+        x, feasible = _guided_draw(u, guided), guided.feasible
         logp = -gaussian_nll(x, mean, std).sum()
         cache, next_mean, next_std = decode_step(cvae.decoder, cache, x)
         return (cache, next_mean, next_std, x, x_t), (x, logp, feasible)
 
     steps = jnp.arange(1, horizon - 1)
-    keys = jax.random.split(key, horizon - 2)
-    _, (body, logps, feasible) = jax.lax.scan(step, (cache, mean, std, s, s), (steps, keys))
+    draws = jax.vmap(lambda k: uniform(k, s.shape))(jax.random.split(key, horizon - 2))  # (T-2, d)
+    _, (body, logps, feasible) = jax.lax.scan(step, (cache, mean, std, s, s), (steps, draws))
     traj = norm.decode(jnp.concatenate([s[None], body, g[None]]))
     sat = _satisfaction(traj, cons)._replace(feasible=feasible.all())  # (ee-space check only)
     # the log-density of physical samples includes the Jacobian of the normalisation

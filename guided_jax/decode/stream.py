@@ -14,6 +14,7 @@ minus obstacle penalty), the best one sent. The state holds that one history (no
 from __future__ import annotations
 
 import functools
+import weakref
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -22,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
-from guided_jax.decode.beam import score_candidates
+from guided_jax.decode.beam import score_draws, step_draws
 from guided_jax.decode.cache import DecoderCache, decode_step, init_cache
 from guided_jax.decode.constraints import Constraints, as_constraints
 from guided_jax.decode.generate import (
@@ -47,7 +48,7 @@ class StreamState(eqx.Module):
     previous: Float[Array, " d"]  # the sample before it (for acceleration bounds)
     score: Float[Array, ""]
     step: Int[Array, ""]  # 0-based index of the next sample to generate (1 after init)
-    step_keys: PRNGKeyArray  # (horizon - 2,) one key per generated sample, as generate() uses them
+    draws: Float[Array, "n R d"]  # n = horizon - 2: each sample's uniform draws, from the keys generate() uses
     goal: Float[Array, " d"]
     temperature: Float[Array, ""]
     feasible: Bool[Array, ""]
@@ -94,10 +95,10 @@ def _init(model, start, goal, z, key, temperature, horizon: int, beams: int) -> 
     cache, _, _ = init_cache(decoder, z, s, g, horizon, horizon)
     # init_cache wrote goal and start; roll the start back to "pending" by resetting length
     cache = cache._replace(length=jnp.asarray(1), previous=g)
+    draws = jax.vmap(lambda k: step_draws(k, 1, beams, s.shape[0])[0])(jax.random.split(key, horizon - 2))
     return StreamState(
-        cache=cache, pending=s, previous=s, score=jnp.float32(0), step=jnp.asarray(1),
-        step_keys=jax.random.split(key, horizon - 2), goal=g, temperature=temperature,
-        feasible=jnp.asarray(True), beams=beams,
+        cache=cache, pending=s, previous=s, score=jnp.float32(0), step=jnp.asarray(1), draws=draws, goal=g,
+        temperature=temperature, feasible=jnp.asarray(True), beams=beams,
     )  # fmt: skip
 
 
@@ -117,39 +118,106 @@ def stream_step(
     constraints keep their shapes and nothing recompiles). Joint-space models stay inside the
     robot's joint range unless ``joint_limits=False``.
     """
-    d = model.config.data_dim
-    constraints = as_constraints(constraints, d, state.step_keys.shape[0] + 2)
-    if model.space == "joint" and joint_limits:
-        constraints = _within_jit(constraints, *_joint_range(model.robot, d))
+    d, space = model.config.data_dim, model.space
+    joint = space == "joint" and joint_limits
+    constraints = _prepared(constraints, d, state.draws.shape[0] + 2, model.robot if joint else None)
     use_observed = observed is not None
-    observed = jnp.zeros(d, jnp.float32) if observed is None else jnp.asarray(observed, jnp.float32)
-    if observed.shape != (d,):
-        raise ValueError(f"observed must have shape ({d},), got {observed.shape}")
-    if use_observed and not isinstance(observed, jax.core.Tracer) and not np.isfinite(np.asarray(observed)).all():
-        raise ValueError(f"observed must be finite, got {np.asarray(observed).tolist()}")
-    kinematics = _robot_kinematics(model.robot) if model.space == "joint" else None
-    return _step(model, state, constraints, observed, jnp.asarray(use_observed), kinematics)
+    if use_observed:
+        observed = jnp.asarray(observed, jnp.float32)
+        if observed.shape != (d,):
+            raise ValueError(f"observed must have shape ({d},), got {observed.shape}")
+        if not isinstance(observed, jax.core.Tracer) and not np.isfinite(np.asarray(observed)).all():
+            raise ValueError(f"observed must be finite, got {np.asarray(observed).tolist()}")
+    else:
+        observed = _zeros(d)
+    kinematics = _robot_kinematics(model.robot) if space == "joint" else None
+    bound = _once_per_object(_BOUND, model, lambda: _Bound.of(model))
+    args = (None if bound else model, state, constraints, observed, _flag(use_observed), kinematics)
+    return _step(bound, *args)
 
 
-@jax.jit
-def _step(model, state: StreamState, cons: Constraints, observed, use_observed, kinematics):
+# A control loop calls stream_step at a high rate with the same model and, usually, the same
+# Constraints value. Passing the model's ~170 arrays each call costs more than the step
+# (flattening its pytree in Python, then parsing the arguments), so a concrete model is bound
+# into the compiled step as constants (one program per model, which also folds the weights'
+# transposes: measured 1.6x faster per call); re-checking the constraints (a device-to-host
+# copy of the via times) is done once per Constraints value. Both are immutable and keyed by
+# identity; entries go when the object does (weak references).
+_BOUND: dict = {}
+_CHECKED: dict = {}
+
+
+class _Bound:
+    """A concrete model, bound into the compiled step by identity (a static argument)."""
+
+    def __init__(self, model: TrajectoryModel):
+        self.model = weakref.ref(model)
+
+    @classmethod
+    def of(cls, model: TrajectoryModel) -> "_Bound | None":
+        concrete = not any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves(model))
+        return cls(model) if concrete else None  # under a trace the model is an argument
+
+
+def _once_per_object(table: dict, obj, make):
+    """``make()`` computed once per live ``obj`` (an immutable pytree), keyed by identity."""
+    key = id(obj)
+    entry = table.get(key)
+    if entry is not None and entry[0]() is obj:
+        return entry[1]
+    value = make()
+    table[key] = (weakref.ref(obj, lambda _: table.pop(key, None)), value)
+    return value
+
+
+def _prepared(constraints, d: int, horizon: int, robot: str | None) -> Constraints:
+    """``constraints`` checked for the model (and within the joint range of ``robot``)."""
+
+    def prepare():
+        cons = as_constraints(constraints, d, horizon)
+        return cons if robot is None else _within_jit(cons, *_joint_range(robot, d))
+
+    if not isinstance(constraints, Constraints):  # None (cached), or items combined each call
+        return prepare()
+    done = _once_per_object(_CHECKED, constraints, dict)  # (d, horizon, robot) -> prepared value
+    key = (d, horizon, robot)
+    if key not in done:
+        cons = prepare()
+        done[key] = None if cons is constraints else cons  # no strong reference to the key object
+    return constraints if done[key] is None else done[key]
+
+
+@functools.cache
+def _zeros(d: int) -> Array:
+    with jax.ensure_compile_time_eval():  # a concrete array even if first called under a trace
+        return jnp.zeros(d, jnp.float32)
+
+
+@functools.cache
+def _flag(value: bool) -> Array:
+    with jax.ensure_compile_time_eval():
+        return jnp.asarray(value)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _step(bound: _Bound | None, model, state: StreamState, cons: Constraints, observed, use_observed, kinematics):
+    model = model if bound is None else bound.model()
     norm, decoder, R = model.normalizer, model.cvae.decoder, state.beams
-    horizon = state.cache.keys.shape[1]  # (L, capacity, H, dh): capacity = horizon
+    horizon = state.cache.keys[0].shape[-1]  # (H, dh, capacity): capacity = horizon
     ncons = _normalised(cons, norm.mean, norm.scale)
     token = jnp.where(use_observed, norm.encode(observed), state.pending)
     cache, mean, std = decode_step(decoder, state.cache, token)
     j = state.step  # 0-based index of the sample to generate (x_t = token at index j - 1)
-    k = state.step_keys[jnp.minimum(j - 1, state.step_keys.shape[0] - 1)]
-    keys = (k[None] if R == 1 else jax.random.split(k, R))[None]  # (1 beam, R candidates)
-    cand, ok, _, total = score_candidates(
-        keys, mean[None], std[None], token[None], state.previous[None], state.score[None], j, ncons, cons, norm,
+    u = state.draws[jnp.minimum(j - 1, state.draws.shape[0] - 1)][None]  # (1 beam, R candidates, d)
+    cand, ok, _, total = score_draws(
+        u, mean[None], std[None], token[None], state.previous[None], state.score[None], j, ncons, cons, norm,
         state.temperature, kinematics,
     )  # fmt: skip
     best = jnp.argmax(total[0])
     x = cand[0, best]
     done = j >= horizon - 1
     new = StreamState(
-        cache=cache, pending=x, previous=token, score=total[0, best], step=j + 1, step_keys=state.step_keys,
+        cache=cache, pending=x, previous=token, score=total[0, best], step=j + 1, draws=state.draws,
         goal=state.goal, temperature=state.temperature, feasible=state.feasible & ok[0, best], beams=R,
     )  # fmt: skip
     new = jax.tree.map(lambda a, b: jnp.where(done, a, b), state, new)  # past the end: keep state

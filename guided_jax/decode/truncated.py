@@ -3,9 +3,11 @@
 Bounds far in a tail are the normal case here (a decoder that wants to move faster than a
 velocity bound puts its mean many standard deviations outside the interval), where the plain
 inverse CDF loses all precision. Each interval is first oriented so that it lies mostly on
-the negative side, where ``log_ndtr`` is accurate; the quantile is solved in log space by
-Newton's method from an asymptotic start, a fixed number of iterations (jit-friendly, no
-rejection, no clipping of the distribution).
+the negative side, where ``log_ndtr`` is accurate; the quantile is ``ndtri(exp(log p))``,
+and in the deep tail (log p <= -30) Newton's method in log space from an asymptotic start, a
+fixed number of iterations (jit-friendly, no rejection, no clipping of the distribution).
+Draws are ``u = uniform(key, shape)`` then :func:`truncated_from_uniform`, so batched callers
+can vmap only the key-to-uniform step and sample the whole batch as one array.
 """
 
 from __future__ import annotations
@@ -19,15 +21,14 @@ from jaxtyping import Array, Float, PRNGKeyArray
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 _NEWTON_STEPS = 6
+_DEEP_TAIL = -30.0  # log_p below which ndtri(exp(log_p)) loses accuracy: Newton from an asymptotic start
 
 
-def _log_ndtr_inverse(log_p: Float[Array, "..."]) -> Float[Array, "..."]:
-    """x with log Phi(x) = log_p, for log_p <= log(1/2) (the lower half)."""
-    direct = ndtri(jnp.exp(jnp.maximum(log_p, -30.0)))
-    # Asymptotic start in the deep tail: log Phi(x) ~ -x²/2 - log(-x) - log sqrt(2 pi).
+def _tail_quantile(log_p: Float[Array, "..."]) -> Float[Array, "..."]:
+    """x with log Phi(x) = log_p in the deep lower tail (log_p <= -30): Newton's method from
+    the asymptotic start log Phi(x) ~ -x²/2 - log(-x) - log sqrt(2 pi)."""
     t = jnp.sqrt(jnp.maximum(-2.0 * log_p, 1.0))
-    asymptotic = -jnp.sqrt(jnp.maximum(t**2 - 2.0 * jnp.log(t) - 2.0 * _HALF_LOG_2PI, 1e-6))
-    x = jnp.where(log_p > -30.0, direct, asymptotic)
+    x = -jnp.sqrt(jnp.maximum(t**2 - 2.0 * jnp.log(t) - 2.0 * _HALF_LOG_2PI, 1e-6))
     for _ in range(_NEWTON_STEPS):
         log_cdf = log_ndtr(x)
         slope = jnp.exp(-0.5 * x**2 - _HALF_LOG_2PI - log_cdf)  # d/dx log Phi(x) = phi / Phi
@@ -35,22 +36,45 @@ def _log_ndtr_inverse(log_p: Float[Array, "..."]) -> Float[Array, "..."]:
     return x
 
 
+def _quantile(log_p: Float[Array, "..."]) -> Float[Array, "..."]:
+    """x with log Phi(x) = log_p (any log_p <= 0), to float32 accuracy.
+
+    Above the deep tail (log_p > -30) ``ndtri(exp(log_p))`` is already as accurate as Newton's
+    method (max relative error 3e-7 against float64 for both; tested), so Newton runs only when
+    some element is in the deep tail: a ``lax.cond`` over the whole array, which skips it in
+    the usual case of bounds that are inactive or near the mean (under ``jax.vmap`` both run).
+    """
+    direct = ndtri(jnp.exp(jnp.maximum(log_p, _DEEP_TAIL)))
+    tail = log_p <= _DEEP_TAIL
+    newton = lambda x: jnp.where(tail, _tail_quantile(jnp.minimum(log_p, _DEEP_TAIL)), x)  # noqa: E731
+    return jax.lax.cond(tail.any(), newton, lambda x: x, direct)
+
+
+def truncated_from_uniform(
+    u: Float[Array, "..."], lower: Float[Array, "..."], upper: Float[Array, "..."]
+) -> Float[Array, "..."]:
+    """The N(0, 1) quantile truncated to ``[lower, upper]`` at ``u`` in (0, 1) (elementwise,
+    broadcasting; lower < upper): samples when ``u`` is uniform."""
+    flip = (lower + upper) > 0  # orient each interval towards the accurate (lower) tail
+    a = jnp.where(flip, -upper, lower)
+    b = jnp.where(flip, -lower, upper)
+    log_a, log_b = log_ndtr(a), log_ndtr(b)
+    # p = Phi(b) * (u + (1 - u) * Phi(a) / Phi(b)), in logs
+    log_p = log_b + jnp.log(u + (1.0 - u) * jnp.exp(log_a - log_b))
+    x = jnp.clip(_quantile(log_p), a, b)
+    return jnp.where(flip, -x, x)
+
+
+def uniform(key: PRNGKeyArray, shape) -> Float[Array, "..."]:
+    """The uniform draws in [1e-7, 1) that :func:`standard_truncated_normal` uses for ``key``."""
+    return jax.random.uniform(key, shape, minval=1e-7, maxval=1.0)
+
+
 def standard_truncated_normal(
     key: PRNGKeyArray, lower: Float[Array, "..."], upper: Float[Array, "..."]
 ) -> Float[Array, "..."]:
     """Samples of N(0, 1) truncated to ``[lower, upper]`` (elementwise; lower < upper)."""
-    flip = (lower + upper) > 0  # orient each interval towards the accurate (lower) tail
-    a = jnp.where(flip, -upper, lower)
-    b = jnp.where(flip, -lower, upper)
-    u = jax.random.uniform(key, jnp.shape(a), minval=1e-7, maxval=1.0)
-    log_a, log_b = log_ndtr(a), log_ndtr(b)
-    # p = Phi(b) * (u + (1 - u) * Phi(a) / Phi(b)), in logs
-    log_p = log_b + jnp.log(u + (1.0 - u) * jnp.exp(log_a - log_b))
-    x = jnp.clip(_log_ndtr_inverse(jnp.minimum(log_p, math.log(0.5))), a, b)
-    # log_p > log(1/2) happens only for intervals straddling 0 (oriented); use the plain form
-    plain = jnp.clip(ndtri(jnp.exp(log_p)), a, b)
-    x = jnp.where(log_p > math.log(0.5), plain, x)
-    return jnp.where(flip, -x, x)
+    return truncated_from_uniform(uniform(key, jnp.broadcast_shapes(jnp.shape(lower), jnp.shape(upper))), lower, upper)
 
 
 def truncated_normal(
