@@ -53,15 +53,20 @@ class Recipe:
 # Paper §IV-C: train on iiwa + UR5e + Sawyer end-effector data, validate on Jaco, test on Panda;
 # the single-robot baselines of that experiment use the same validation and test robots.
 _MULTI = dict(space="ee", val_robot="jaco", test_robot="panda")
+# As shipped: trained on a 2-core CPU (benchmarks/RESULTS.md), batch 64 and the steps each run
+# reached; the multi-robot model and its baselines at the same 3,000 steps. On a GPU, pass
+# --set batch_size=null (the paper's 256 / 128) and --steps 30000.
+_CPU = dict(batch_size=64)
 RECIPES: dict[str, Recipe] = {
-    "panda-ee": Recipe(("panda",), "ee", note="Panda end-effector positions (m)"),
-    "panda-joint": Recipe(("panda",), "joint", note="Panda joint positions (rad)"),
-    "iiwa-joint": Recipe(("iiwa",), "joint", note="KUKA LBR iiwa joint positions (rad)"),
-    "multi-ee": Recipe(("iiwa", "ur5e", "sawyer"), **_MULTI, note="end-effector positions of three arms (m)"),
-    "iiwa-ee": Recipe(("iiwa",), **_MULTI, note="single-robot baseline of multi-ee"),
-    "ur5e-ee": Recipe(("ur5e",), **_MULTI, note="single-robot baseline of multi-ee"),
-    "sawyer-ee": Recipe(("sawyer",), **_MULTI, note="single-robot baseline of multi-ee"),
-}
+    "panda-ee": Recipe(("panda",), "ee", steps=16_250, **_CPU, note="Panda end-effector positions (m)"),
+    "panda-joint": Recipe(("panda",), "joint", steps=2_750, **_CPU, note="Panda joint positions (rad)"),
+    "iiwa-joint": Recipe(("iiwa",), "joint", steps=2_000, **_CPU, note="KUKA LBR iiwa joint positions (rad)"),
+    "multi-ee": Recipe(("iiwa", "ur5e", "sawyer"), **_MULTI, steps=3_000, **_CPU,
+                       note="end-effector positions of three arms (m)"),
+    "iiwa-ee": Recipe(("iiwa",), **_MULTI, steps=3_000, **_CPU, note="single-robot baseline of multi-ee"),
+    "ur5e-ee": Recipe(("ur5e",), **_MULTI, steps=3_000, **_CPU, note="single-robot baseline of multi-ee"),
+    "sawyer-ee": Recipe(("sawyer",), **_MULTI, steps=3_000, **_CPU, note="single-robot baseline of multi-ee"),
+}  # fmt: skip
 
 
 BACKEND = "auto"  # set by --backend
@@ -248,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", default=str(REPO / "runs"))
     parser.add_argument("--steps", type=int, default=None, help="total steps (default: the recipe's)")
     parser.add_argument("--max-minutes", type=float, default=None, help="stop (checkpointed) after this long")
-    parser.add_argument("--eval-every", type=int, default=1000)
+    parser.add_argument("--eval-every", type=int, default=250)
     parser.add_argument("--test-size", type=int, default=SPLIT[2], help="test trajectories for the card")
     parser.add_argument("--backend", default="auto", help="datagen backend: auto, mjx or mujoco")
     parser.add_argument("--set", action="append", default=[], help="override a recipe/model field: key=json")
