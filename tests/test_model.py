@@ -129,7 +129,7 @@ def test_named_configs():
     kinematic = named_config("kinematic", 3)
     assert kinematic.velocity_tokens and kinematic.goal_offset_tokens and kinematic.decoder_layers == 10
     assert named_config("wide", 3).decoder_heads == 2
-    with pytest.raises(ValueError, match="config must be one of paper, wide, kinematic, tiny"):
+    with pytest.raises(ValueError, match="config must be one of paper, wide, kinematic, compact, tiny"):
         named_config("huge", 3)
 
 
