@@ -29,6 +29,8 @@ from guided_jax.model import init_model, named_config
 from guided_jax.model.config import CONFIGS
 from guided_jax.train.evaluate import greedy_decode
 
+STREAM_TICKS = 500  # setpoints timed per stream_step row (about eight episodes)
+
 
 def _median_ms(fn, repeat: int) -> float:
     jax.block_until_ready(fn())
@@ -61,15 +63,24 @@ def main() -> None:
         print(f"{name:40s} {ms:10.3f} ms", flush=True)
 
     for beams, cons in ((1, plain), (25, obstacles)):
-        state = stream_init(model, start, goal, key=jax.random.key(1), beam_size=beams, horizon=H)
-        state, _ = stream_step(model, state, cons)
-        holder = {"state": state}
+        # a control loop: whole episodes of H - 2 setpoints, a fresh stream_init (not timed) after
+        # each; the median over STREAM_TICKS setpoints
+        fresh = lambda b=beams: stream_init(model, start, goal, key=jax.random.key(1), beam_size=b, horizon=H)  # noqa: E731
+        holder = {"state": stream_step(model, fresh(), cons)[0], "ticks": 1}
 
-        def tick(cons=cons, holder=holder):
+        def tick(cons=cons, holder=holder, fresh=fresh):
             holder["state"], setpoint = stream_step(model, holder["state"], cons)
+            holder["ticks"] += 1
             return setpoint
 
-        record(f"stream_step beam {beams}{' + obstacles' if beams > 1 else ''}", _median_ms(tick, args.repeat))
+        times = []
+        for _ in range(max(args.repeat, STREAM_TICKS)):
+            if holder["ticks"] >= H - 2:
+                holder["state"], holder["ticks"] = jax.block_until_ready(fresh()), 0
+            started = time.perf_counter()
+            jax.block_until_ready(tick())
+            times.append(time.perf_counter() - started)
+        record(f"stream_step beam {beams}{' + obstacles' if beams > 1 else ''}", 1e3 * float(np.median(times)))
     for beams in (1, 5, 25):
         cons = plain if beams == 1 else obstacles
         ms = _median_ms(lambda b=beams, c=cons: generate(model, start, goal, c, key=jax.random.key(2), beam_size=b,
