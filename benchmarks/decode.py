@@ -49,7 +49,11 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=20)
     parser.add_argument("--batch", type=int, default=0, help="goals for the vmapped row (0: skip)")
     parser.add_argument("--json", default="benchmarks/out/decode.json")
+    parser.add_argument("--sync-dispatch", action="store_true",
+                        help="jax_cpu_enable_async_dispatch=False: calls run in the calling thread")  # fmt: skip
     args = parser.parse_args()
+    if args.sync_dispatch:
+        jax.config.update("jax_cpu_enable_async_dispatch", False)
 
     model = init_model(named_config(args.config, 3), space="ee", robot="panda", key=jax.random.key(0))
     start, goal, H = jnp.array([0.3, -0.2, 0.5]), jnp.array([0.5, 0.3, 0.4]), 64
