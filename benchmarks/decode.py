@@ -4,7 +4,8 @@
     python benchmarks/decode.py --config paper   # the paper's 10 layers of 8 heads x 2
     python benchmarks/decode.py --batch 1024     # also vmapped generate over many goals
 
-Rows: ``stream_step`` per setpoint (beam 1; beam 25 with 3 sphere obstacles); ``generate``
+Rows: ``stream_step`` per setpoint through a ``StreamStepper`` (beam 1; beam 25 with 3 sphere
+obstacles), and beam 25 through plain ``stream_step(model, ...)``; ``generate``
 per whole trajectory (T = 64; beam 1, 5, 25; obstacles with beams > 1); ``naive`` is a
 decoder that recomputes the whole prefix at every step (``train.evaluate.greedy_decode``),
 against the KV-cached mean path (``decode.mean_path``); ``batched`` is vmapped ``generate``
@@ -24,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from guided_jax.decode import Constraints, generate, mean_path, stream_init, stream_step
+from guided_jax.decode import Constraints, StreamStepper, generate, mean_path, stream_init, stream_step
 from guided_jax.model import init_model, named_config
 from guided_jax.model.config import CONFIGS
 from guided_jax.train.evaluate import greedy_decode
@@ -66,14 +67,19 @@ def main() -> None:
         rows.append(dict(name=name, ms=ms, **extra))
         print(f"{name:40s} {ms:10.3f} ms", flush=True)
 
-    for beams, cons in ((1, plain), (25, obstacles)):
+    stepper = StreamStepper(model)
+    for name, step, beams, cons in (
+        ("stream_step beam 1", stepper, 1, plain),
+        ("stream_step beam 25 + obstacles", stepper, 25, obstacles),
+        ("stream_step beam 25 + obstacles, model as argument", lambda st, c: stream_step(model, st, c), 25, obstacles),
+    ):
         # a control loop: whole episodes of H - 2 setpoints, a fresh stream_init (not timed) after
         # each; the median over STREAM_TICKS setpoints
         fresh = lambda b=beams: stream_init(model, start, goal, key=jax.random.key(1), beam_size=b, horizon=H)  # noqa: E731
-        holder = {"state": stream_step(model, fresh(), cons)[0], "ticks": 1}
+        holder = {"state": step(fresh(), cons)[0], "ticks": 1}
 
-        def tick(cons=cons, holder=holder, fresh=fresh):
-            holder["state"], setpoint = stream_step(model, holder["state"], cons)
+        def tick(cons=cons, holder=holder, step=step):
+            holder["state"], setpoint = step(holder["state"], cons)
             holder["ticks"] += 1
             return setpoint
 
@@ -84,7 +90,7 @@ def main() -> None:
             started = time.perf_counter()
             jax.block_until_ready(tick())
             times.append(time.perf_counter() - started)
-        record(f"stream_step beam {beams}{' + obstacles' if beams > 1 else ''}", 1e3 * float(np.median(times)))
+        record(name, 1e3 * float(np.median(times)))
     for beams in (1, 5, 25):
         cons = plain if beams == 1 else obstacles
         ms = _median_ms(lambda b=beams, c=cons: generate(model, start, goal, c, key=jax.random.key(2), beam_size=b,

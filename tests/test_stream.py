@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from helpers import untrained_ee_model
 
+import guided_jax as gj
 from guided_jax.decode import Constraints, generate, stream_init, stream_step
 
 H = 12
@@ -51,7 +52,7 @@ def test_constraints_change_mid_motion_without_recompiling(model):
     m, data = model
     start, goal = jnp.asarray(data.ee[2, 0]), jnp.asarray(data.ee[2, -1])
     loose, tight = Constraints.create(3, velocity=(-1.0, 1.0)), Constraints.create(3, velocity=(-0.01, 0.01))
-    from guided_jax.decode.stream import _step
+    from guided_jax.decode.stream import _step_jit
 
     state = stream_init(m, start, goal, key=jax.random.key(3), horizon=H)
     points = []
@@ -59,19 +60,27 @@ def test_constraints_change_mid_motion_without_recompiling(model):
         state, p = stream_step(m, state, loose if i < 3 else tight)
         points.append(np.asarray(p))
         if i == 0:
-            compiled = _step._cache_size()
+            compiled = _step_jit._cache_size()
     assert np.abs(np.diff(points[2:], axis=0)).max() <= 0.01 + 1e-6
-    assert _step._cache_size() == compiled  # new constraint values, same program
+    assert _step_jit._cache_size() == compiled  # new constraint values, same program
 
 
-def test_stream_step_under_jit_equals_the_bound_model(model):
-    """A concrete model is bound into the compiled step as constants; a traced one is an argument."""
+def test_stream_step_under_jit_and_the_stepper_equal_plain_stream_step(model):
+    """StreamStepper (the model compiled in as constants) and a traced model give stream_step's setpoints."""
     import equinox as eqx
 
     m, data = model
     start, goal = jnp.asarray(data.ee[3, 0]), jnp.asarray(data.ee[3, -1])
     cons = Constraints.create(3, velocity=(-0.08, 0.08))
     state = stream_init(m, start, goal, key=jax.random.key(4), beam_size=3, horizon=H)
-    eager = stream_step(m, state, cons)[1]
+    step = gj.StreamStepper(m)
+    plain_state, stepped_state = state, state
+    for tick in range(5):
+        observed = None if tick != 2 else jnp.asarray(data.ee[3, 2])
+        plain_state, plain = stream_step(m, plain_state, cons, observed)
+        stepped_state, stepped = step(stepped_state, cons, observed)
+        np.testing.assert_allclose(stepped, plain, rtol=1e-6, atol=1e-7)
     traced = eqx.filter_jit(lambda mm, st: stream_step(mm, st, cons)[1])(m, state)
-    np.testing.assert_allclose(traced, eager, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(traced, stream_step(m, state, cons)[1], rtol=1e-6, atol=1e-7)
+    with pytest.raises(ValueError, match="velocity|VelocityBounds"):  # checked on a new Constraints value
+        step(state, [gj.VelocityBounds(0.1, -0.1)])

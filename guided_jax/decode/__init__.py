@@ -14,7 +14,7 @@ from guided_jax.decode.constraints import (
     ViaPoints,
 )
 from guided_jax.decode.generate import GenerateResult, Satisfaction, generate
-from guided_jax.decode.stream import StreamState, stream_init, stream_step
+from guided_jax.decode.stream import StreamState, StreamStepper, stream_init, stream_step
 from guided_jax.decode.truncated import standard_truncated_normal, truncated_normal, truncated_normal_mean
 
 __all__ = [
@@ -31,6 +31,7 @@ __all__ = [
     "VelocityBounds",
     "ViaPoint",
     "ViaPoints",
+    "StreamStepper",
     "stream_init",
     "stream_step",
     "generate",

@@ -14,7 +14,6 @@ minus obstacle penalty), the best one sent. The state holds that one history (no
 from __future__ import annotations
 
 import functools
-import weakref
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -118,73 +117,63 @@ def stream_step(
     constraints keep their shapes and nothing recompiles). Joint-space models stay inside the
     robot's joint range unless ``joint_limits=False``.
     """
-    d, space = model.config.data_dim, model.space
-    joint = space == "joint" and joint_limits
+    d, joint = model.config.data_dim, model.space == "joint" and joint_limits
     constraints = _prepared(constraints, d, state.draws.shape[0] + 2, model.robot if joint else None)
-    use_observed = observed is not None
-    if use_observed:
-        observed = jnp.asarray(observed, jnp.float32)
-        if observed.shape != (d,):
-            raise ValueError(f"observed must have shape ({d},), got {observed.shape}")
-        if not isinstance(observed, jax.core.Tracer) and not np.isfinite(np.asarray(observed)).all():
-            raise ValueError(f"observed must be finite, got {np.asarray(observed).tolist()}")
-    else:
-        observed = _zeros(d)
-    kinematics = _robot_kinematics(model.robot) if space == "joint" else None
-    bound = _once_per_object(_BOUND, model, lambda: _Bound.of(model))
-    args = (None if bound else model, state, constraints, observed, _flag(use_observed), kinematics)
-    return _step(bound, *args)
+    observed, use_observed = _observation(observed, d)
+    kinematics = _robot_kinematics(model.robot) if model.space == "joint" else None
+    return _step_jit(model, state, constraints, observed, use_observed, kinematics)
 
 
-# A control loop calls stream_step at a high rate with the same model and, usually, the same
-# Constraints value. Passing the model's ~170 arrays each call costs more than the step
-# (flattening its pytree in Python, then parsing the arguments), so a concrete model is bound
-# into the compiled step as constants (one program per model, which also folds the weights'
-# transposes: measured 1.6x faster per call); re-checking the constraints (a device-to-host
-# copy of the via times) is done once per Constraints value. Both are immutable and keyed by
-# identity; entries go when the object does (weak references).
-_BOUND: dict = {}
-_CHECKED: dict = {}
+class StreamStepper:
+    """:func:`stream_step` for one model, for control loops: ``step = StreamStepper(model)``,
+    then ``state, setpoint = step(state, constraints, observed)`` every tick.
+
+    Equal to ``stream_step(model, ...)``, faster per call: the model's weights are compiled into
+    the step as constants (no flattening of its ~170 arrays per call, weight transposes folded:
+    measured 1.6x per call on CPU), and a ``Constraints`` value is checked once, on its first
+    call, and reused while the same object is passed (it is immutable). One compilation per
+    stepper and constraint shape; the model must be concrete (not traced).
+    """
+
+    def __init__(self, model: TrajectoryModel, *, joint_limits: bool = True):
+        if any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves(model)):
+            raise ValueError("StreamStepper needs a concrete model; under a trace call stream_step instead")
+        self.model, self.joint_limits = model, joint_limits
+        self._step = jax.jit(functools.partial(_step, model))
+        self._kinematics = _robot_kinematics(model.robot) if model.space == "joint" else None
+        self._checked: tuple[Constraints, int, Constraints] | None = None  # (given, horizon, prepared)
+
+    def __call__(self, state: StreamState, constraints: Constraints | Sequence | None = None, observed=None):
+        m = self.model
+        d, horizon = m.config.data_dim, state.draws.shape[0] + 2
+        last = self._checked
+        if last is not None and last[0] is constraints and last[1] == horizon:
+            prepared = last[2]
+        else:
+            robot = m.robot if m.space == "joint" and self.joint_limits else None
+            prepared = _prepared(constraints, d, horizon, robot)
+            if isinstance(constraints, Constraints):
+                self._checked = (constraints, horizon, prepared)
+        observed, use_observed = _observation(observed, d)
+        return self._step(state, prepared, observed, use_observed, self._kinematics)
 
 
-class _Bound:
-    """A concrete model, bound into the compiled step by identity (a static argument)."""
-
-    def __init__(self, model: TrajectoryModel):
-        self.model = weakref.ref(model)
-
-    @classmethod
-    def of(cls, model: TrajectoryModel) -> "_Bound | None":
-        concrete = not any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves(model))
-        return cls(model) if concrete else None  # under a trace the model is an argument
-
-
-def _once_per_object(table: dict, obj, make):
-    """``make()`` computed once per live ``obj`` (an immutable pytree), keyed by identity."""
-    key = id(obj)
-    entry = table.get(key)
-    if entry is not None and entry[0]() is obj:
-        return entry[1]
-    value = make()
-    table[key] = (weakref.ref(obj, lambda _: table.pop(key, None)), value)
-    return value
+def _observation(observed, d: int):
+    """``observed`` (d,) checked, and whether it was given (as arrays for the compiled step)."""
+    if observed is None:
+        return _zeros(d), _flag(False)
+    observed = jnp.asarray(observed, jnp.float32)
+    if observed.shape != (d,):
+        raise ValueError(f"observed must have shape ({d},), got {observed.shape}")
+    if not isinstance(observed, jax.core.Tracer) and not np.isfinite(np.asarray(observed)).all():
+        raise ValueError(f"observed must be finite, got {np.asarray(observed).tolist()}")
+    return observed, _flag(True)
 
 
 def _prepared(constraints, d: int, horizon: int, robot: str | None) -> Constraints:
     """``constraints`` checked for the model (and within the joint range of ``robot``)."""
-
-    def prepare():
-        cons = as_constraints(constraints, d, horizon)
-        return cons if robot is None else _within_jit(cons, *_joint_range(robot, d))
-
-    if not isinstance(constraints, Constraints):  # None (cached), or items combined each call
-        return prepare()
-    done = _once_per_object(_CHECKED, constraints, dict)  # (d, horizon, robot) -> prepared value
-    key = (d, horizon, robot)
-    if key not in done:
-        cons = prepare()
-        done[key] = None if cons is constraints else cons  # no strong reference to the key object
-    return constraints if done[key] is None else done[key]
+    cons = as_constraints(constraints, d, horizon)
+    return cons if robot is None else _within_jit(cons, *_joint_range(robot, d))
 
 
 @functools.cache
@@ -199,9 +188,7 @@ def _flag(value: bool) -> Array:
         return jnp.asarray(value)
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _step(bound: _Bound | None, model, state: StreamState, cons: Constraints, observed, use_observed, kinematics):
-    model = model if bound is None else bound.model()
+def _step(model, state: StreamState, cons: Constraints, observed, use_observed, kinematics):
     norm, decoder, R = model.normalizer, model.cvae.decoder, state.beams
     horizon = state.cache.keys[0].shape[-1]  # (H, dh, capacity): capacity = horizon
     ncons = _normalised(cons, norm.mean, norm.scale)
@@ -223,3 +210,6 @@ def _step(bound: _Bound | None, model, state: StreamState, cons: Constraints, ob
     new = jax.tree.map(lambda a, b: jnp.where(done, a, b), state, new)  # past the end: keep state
     setpoint = jnp.where(done, norm.decode(state.goal), norm.decode(x))
     return new, setpoint
+
+
+_step_jit = jax.jit(_step)
