@@ -281,8 +281,6 @@ def test_streaming_names_bad_arguments(model):
 
 
 def test_batched_obstacle_penalty_equals_the_per_point_penalty():
-    from guided_jax.decode.beam import _penalty
-
     cons = Constraints.create(3, obstacle_centers=[[0.1, 0.0, 0.2], [0.0, 0.3, -0.1]], obstacle_radii=[0.3, 0.2],
                               obstacle_weight=100.0, max_obstacles=3)  # fmt: skip
     points = 0.3 * jax.random.normal(jax.random.key(21), (4, 5, 3))
@@ -290,4 +288,5 @@ def test_batched_obstacle_penalty_equals_the_per_point_penalty():
     per_beam = jax.vmap(cons.obstacles.penalty, in_axes=(0, None))
     reference = jax.vmap(per_beam)(points, previous)
     assert (np.asarray(reference) > 0).any()
-    np.testing.assert_allclose(_penalty(cons.obstacles, points, previous), reference, rtol=1e-5, atol=1e-6)
+    batched = cons.obstacles.penalty(points, previous[:, None])  # (4, 5) at once, as beam search calls it
+    np.testing.assert_allclose(batched, reference, rtol=1e-5, atol=1e-6)

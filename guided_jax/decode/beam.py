@@ -17,7 +17,6 @@ import functools
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
 
 from guided_jax.decode.cache import decode_beams, init_cache, select_beams, tile_beams
 from guided_jax.decode.constraints import Constraints
@@ -65,21 +64,8 @@ def score_draws(u, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperat
     cand = _guided_draw(u, jax.tree.map(lambda a: a[:, None], g))  # all B x R at once: no vmap
     ok = jnp.broadcast_to(g.feasible[:, None], u.shape[:2])
     cand_logp = -gaussian_nll(cand, mean[:, None], std[:, None]).sum(-1)
-    penalty = _penalty(cons.obstacles, jax.vmap(jax.vmap(end_effector))(cand), jax.vmap(end_effector)(x_t))
+    penalty = cons.obstacles.penalty(jax.vmap(jax.vmap(end_effector))(cand), jax.vmap(end_effector)(x_t)[:, None])
     return cand, ok, cand_logp, score[:, None] + cand_logp - penalty
-
-
-def _penalty(spheres, points: Float[Array, "B R 3"], previous: Float[Array, "B 3"]) -> Float[Array, "B R"]:
-    """``Spheres.penalty(point, previous)`` of every candidate at once: the swept step from each
-    beam's last end-effector position ``previous`` to its candidates ``points``. Sums over x, y, z
-    are three adds (the same sums), not size-3 reductions, which XLA's CPU backend runs slowly."""
-    a = previous[:, None, None, :]  # (B, 1, 1, 3)
-    ab, ac = points[..., None, :] - a, spheres.center - a  # (B, R, 1, 3), (B, 1, O, 3)
-    dot = lambda u, v: u[..., 0] * v[..., 0] + u[..., 1] * v[..., 1] + u[..., 2] * v[..., 2]  # noqa: E731
-    t = jnp.clip(dot(ac, ab) / jnp.maximum(dot(ab, ab), 1e-12), 0.0, 1.0)  # (B, R, O)
-    diff = ac - t[..., None] * ab  # centre minus its nearest point on the segment
-    depth = jnp.square(spheres.radius) - dot(diff, diff)
-    return jnp.sum(jnp.where(spheres.active, spheres.weight * jnp.maximum(depth, 0.0), 0.0), axis=-1)
 
 
 @functools.partial(jax.jit, static_argnames=("horizon", "beams"))

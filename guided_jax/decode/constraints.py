@@ -330,20 +330,29 @@ class Spheres(eqx.Module):
         if (weight < 0).any():
             raise ValueError(f"obstacle weight must be non-negative, got {weight.tolist()}")
 
-    def penalty(self, point: Float[Array, " 3"], previous: Float[Array, " 3"] | None = None) -> Float[Array, ""]:
+    def penalty(self, point: Float[Array, "*B 3"], previous: Float[Array, "*B 3"] | None = None) -> Float[Array, "*B"]:
         """``sum_o gamma_o * max(radius_o² - d_o², 0)`` (0 outside every sphere), where d_o is the
         distance from ``center_o`` to ``point`` (paper §II-E) or, given the ``previous`` sample, to
-        the segment ``previous -> point`` (the swept step: a step may not jump through a sphere)."""
-        nearest = point if previous is None else nearest_on_segment(previous, point, self.center)
-        depth = jnp.square(self.radius) - jnp.sum(jnp.square(nearest - self.center), axis=-1)
-        return jnp.sum(jnp.where(self.active, self.weight * jnp.maximum(depth, 0.0), 0.0))
+        the segment ``previous -> point`` (the swept step: a step may not jump through a sphere).
+        Any leading shape (broadcasting ``point`` with ``previous``): one penalty per point."""
+        point = point[..., None, :]  # (*B, 1, 3) against the centres (O, 3)
+        nearest = point if previous is None else nearest_on_segment(previous[..., None, :], point, self.center)
+        diff = nearest - self.center
+        depth = jnp.square(self.radius) - _dot3(diff, diff)  # (*B, O)
+        return jnp.sum(jnp.where(self.active, self.weight * jnp.maximum(depth, 0.0), 0.0), axis=-1)
 
 
 def nearest_on_segment(a: Float[Array, "*B 3"], b: Float[Array, "*B 3"], c: Float[Array, "*B 3"]) -> Array:
     """The point of the segment ``a -> b`` nearest to ``c`` (broadcasting over leading axes)."""
     ab, ac = b - a, c - a
-    t = jnp.sum(ac * ab, axis=-1, keepdims=True) / jnp.maximum(jnp.sum(ab * ab, axis=-1, keepdims=True), 1e-12)
-    return a + jnp.clip(t, 0.0, 1.0) * ab
+    t = _dot3(ac, ab) / jnp.maximum(_dot3(ab, ab), 1e-12)
+    return a + jnp.clip(t, 0.0, 1.0)[..., None] * ab
+
+
+def _dot3(u: Float[Array, "*B 3"], v: Float[Array, "*B 3"]) -> Float[Array, "*B"]:
+    """Dot products over the last axis of size 3 as three adds: the same sum as a reduction,
+    which XLA's CPU backend runs slowly at this size (~410 µs per beam-25 step, measured)."""
+    return u[..., 0] * v[..., 0] + u[..., 1] * v[..., 1] + u[..., 2] * v[..., 2]
 
 
 def _count(requested, present: int, name: str) -> int:
