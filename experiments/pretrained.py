@@ -43,22 +43,26 @@ class Recipe:
     config: str = "compact"
     steps: int = 30_000
     learning_rate: float = 1e-3
+    lr_schedule: str = "constant"
     batch_size: int | None = None  # None: the paper's 256 (ee) / 128 (joint)
     kl_threshold: float = 2.0
     rec_threshold: float = -6.0
     input_noise: float = 0.05
+    model_overrides: dict = dataclasses.field(default_factory=dict)  # ModelConfig fields over `config`
     note: str = ""
 
 
 # Paper §IV-C: train on iiwa + UR5e + Sawyer end-effector data, validate on Jaco, test on Panda;
 # the single-robot baselines of that experiment use the same validation and test robots.
 _MULTI = dict(space="ee", val_robot="jaco", test_robot="panda")
-# As shipped: trained on a 2-core CPU (benchmarks/RESULTS.md), batch 64 and the steps each run
-# reached; the multi-robot model and its baselines at the same 3,000 steps. On a GPU, pass
-# --set batch_size=null (the paper's 256 / 128) and --steps 30000.
+# As shipped: panda-ee on a GPU (batch 256, cosine learning rate); the others on a 2-core CPU
+# (benchmarks/RESULTS.md), batch 64 and the steps each run reached; the multi-robot model and its
+# baselines at the same 3,000 steps. On a GPU, pass --set batch_size=null (the paper's 256 / 128).
 _CPU = dict(batch_size=64)
 RECIPES: dict[str, Recipe] = {
-    "panda-ee": Recipe(("panda",), "ee", steps=16_250, **_CPU, note="Panda end-effector positions (m)"),
+    # Trained on one GPU (H200, 4 runs sharing it): stopped by a 7.5-minute limit at 17,500 steps.
+    "panda-ee": Recipe(("panda",), "ee", steps=20_000, lr_schedule="cosine", model_overrides={"embed_dim": 64},
+                       note="Panda end-effector positions (m)"),
     "panda-joint": Recipe(("panda",), "joint", steps=2_750, **_CPU, note="Panda joint positions (rad)"),
     "iiwa-joint": Recipe(("iiwa",), "joint", steps=2_000, **_CPU, note="KUKA LBR iiwa joint positions (rad)"),
     "multi-ee": Recipe(("iiwa", "ur5e", "sawyer"), **_MULTI, steps=3_000, **_CPU,
@@ -99,8 +103,8 @@ def splits(recipe: Recipe, data_dir: Path) -> tuple[np.ndarray, np.ndarray, np.n
     own = parts[recipe.train_robots[0]]
     val = pick(dataset(recipe.val_robot, data_dir).split(*SPLIT)[1]) if recipe.val_robot else pick(own[1])
     test = pick(dataset(recipe.test_robot, data_dir).split(*SPLIT)[2]) if recipe.test_robot else pick(own[2])
-    checksums = {r: dataset(r, data_dir).checksum() for r in {*recipe.train_robots, recipe.val_robot or "",
-                                                                recipe.test_robot or ""} - {""}}  # fmt: skip
+    robots = sorted({*recipe.train_robots, recipe.val_robot or "", recipe.test_robot or ""} - {""})
+    checksums = {r: dataset(r, data_dir).checksum() for r in robots}
     meta = {
         "train_robots": list(recipe.train_robots),
         "val_robot": recipe.val_robot or recipe.train_robots[0],
@@ -127,12 +131,13 @@ def train(name: str, args: argparse.Namespace) -> None:
     recipe = dataclasses.replace(recipe, **{k: v for k, v in overrides.items() if k in recipe_keys})
     model_config = dataclasses.replace(
         named_config(recipe.config, 3 if recipe.space == "ee" else 7),
-        **{k: v for k, v in overrides.items() if k in model_keys},
+        **{**recipe.model_overrides, **{k: v for k, v in overrides.items() if k in model_keys}},
     )
     run_name = name + (f"-{args.suffix}" if args.suffix else "")
     train_x, val_x, _, meta = splits(recipe, Path(args.data_dir))
     cfg = TrainConfig(
-        steps=args.steps or recipe.steps, learning_rate=recipe.learning_rate, batch_size=recipe.batch_size,
+        steps=args.steps or recipe.steps, learning_rate=recipe.learning_rate, lr_schedule=recipe.lr_schedule,
+        batch_size=recipe.batch_size,
         kl_threshold=recipe.kl_threshold, rec_threshold=recipe.rec_threshold, input_noise=recipe.input_noise,
         eval_every=args.eval_every,
     )  # fmt: skip
@@ -200,6 +205,12 @@ def _summary(values) -> dict:
     return {"mean": float(values.mean()), "median": float(np.median(values)), "p95": float(np.quantile(values, 0.95))}
 
 
+def _schedule(tc: dict) -> str:
+    if tc.get("lr_schedule", "constant") == "cosine":
+        return f"cosine decay to {tc['lr_final_fraction']:g}× over {tc['steps']:,} steps"
+    return "constant"
+
+
 def _card_markdown(name: str, recipe: Recipe, card: dict) -> str:
     f, best, cfg, tc = card["figures"], card["best_validation"], card["config"], card["train_config"]
     u = f["unit"]
@@ -225,10 +236,10 @@ def _card_markdown(name: str, recipe: Recipe, card: dict) -> str:
 - Config: `{recipe.config}` — width {cfg["embed_dim"]}, encoder depth {cfg["encoder_depth"]}, latents
   K = {cfg["num_latents"]} × m = {cfg["latent_dim"]}, decoder {cfg["decoder_layers"]} layers × {cfg["decoder_heads"]}
   heads, velocity tokens {cfg["velocity_tokens"]}, goal-offset tokens {cfg["goal_offset_tokens"]}.
-- RAdam lr {tc["learning_rate"]}, batch {tc["batch_size"]}, mixup {tc["mixup"]}, decoder-input noise
-  {tc["input_noise"]}, ξ_rec {tc["rec_threshold"]}, ξ_kl {tc["kl_threshold"]};
-  {card["steps_trained"]:,} steps in {card["train_seconds"] / 60:.1f} min; shipped weights: the best validation
-  NLL, at step {best["step"]:,}.
+- RAdam lr {tc["learning_rate"]} ({_schedule(tc)}), batch {tc["batch_size"]}, mixup {tc["mixup"]}, decoder-input
+  noise {tc["input_noise"]}, ξ_rec {tc["rec_threshold"]}, ξ_kl {tc["kl_threshold"]};
+  {card["steps_trained"]:,} of {tc["steps"]:,} planned steps in {card["train_seconds"] / 60:.1f} min; shipped weights:
+  the best validation NLL, at step {best["step"]:,}.
 
 ## Validation (at the shipped step, from the training log)
 val NLL {best["val_nll"]:.2f} nats per trajectory (rec {best["val_rec"]:.3f} nats per element, KL

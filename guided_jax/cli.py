@@ -63,7 +63,8 @@ def _train(args: argparse.Namespace) -> int:
 
     data = Dataset.load(args.data)
     dim = 3 if args.space == "ee" else data.joints.shape[-1]
-    options = ("batch_size", "learning_rate", "eval_every", "rec_threshold", "kl_threshold", "input_noise")
+    options = ("batch_size", "learning_rate", "eval_every", "rec_threshold", "kl_threshold", "input_noise",
+               "lr_schedule")  # fmt: skip
     overrides = {k: getattr(args, k) for k in options if getattr(args, k) is not None}
     config = TrainConfig(steps=args.steps, seed=args.seed, **overrides)
     model = train(
@@ -127,6 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
     trainer.add_argument("--steps", type=_positive_int, default=20_000, help="total optimisation steps")
     trainer.add_argument("--batch-size", type=_positive_int, default=None, help="default 256 (ee) / 128 (joint)")
     trainer.add_argument("--lr", dest="learning_rate", type=float, default=None, help="RAdam step size (5e-4)")
+    trainer.add_argument("--lr-schedule", choices=("constant", "cosine"), default=None,
+                         help="constant (default) or cosine decay to 2%% at --steps")  # fmt: skip
     trainer.add_argument("--eval-every", type=_positive_int, default=None, help="steps between evaluations")
     trainer.add_argument("--rec-threshold", type=float, default=None, help="xi_rec, nats per predicted scalar")
     trainer.add_argument("--kl-threshold", type=float, default=None, help="xi_kl, nats per latent scalar")

@@ -1,5 +1,6 @@
 """Training: the ELBO terms, the multiplier rule, overfitting, checkpoints and resumption."""
 
+import dataclasses
 import json
 import math
 
@@ -23,6 +24,7 @@ from guided_jax.train import (
     update_multipliers,
 )
 from guided_jax.train.evaluate import greedy_decode
+from guided_jax.train.loop import learning_rate
 
 FAST = dict(eval_size=4, batch_size=8, learning_rate=3e-3)
 
@@ -109,8 +111,9 @@ def test_greedy_decoding_reproduces_teacher_forcing_on_its_own_output(trajectori
     np.testing.assert_allclose(mean, path[1:-1], atol=1e-5)
 
 
-def test_resume_after_interruption_gives_identical_parameters(tmp_path, trajectories):
-    cfg = TrainConfig(steps=40, eval_every=20, **FAST)
+@pytest.mark.parametrize("schedule", ["constant", "cosine"])
+def test_resume_after_interruption_gives_identical_parameters(tmp_path, trajectories, schedule):
+    cfg = TrainConfig(steps=40, eval_every=20, lr_schedule=schedule, **FAST)
     split = (None, 4, 4)
     whole = train(trajectories, space="ee", model_config=tiny_config(3), train_config=cfg, out=tmp_path / "a",
                   split=split)  # fmt: skip
@@ -130,10 +133,28 @@ def test_resume_after_interruption_gives_identical_parameters(tmp_path, trajecto
     a = load_model(tmp_path / "a" / "best.gjm")
     assert eqx.tree_equal(a, whole)
     # A checkpoint of other settings is never mixed in.
-    other = TrainConfig(steps=60, eval_every=20, **{**FAST, "learning_rate": 1e-3})
+    other = TrainConfig(steps=60, eval_every=20, lr_schedule=schedule, **{**FAST, "learning_rate": 1e-3})
     with pytest.raises(ValueError, match="other settings"):
         train(trajectories, space="ee", model_config=tiny_config(3), train_config=other, out=tmp_path / "b",
               split=split)  # fmt: skip
+
+
+def test_cosine_schedule_decays_to_its_final_fraction_and_pins_the_steps(tmp_path, trajectories):
+    cfg = TrainConfig(steps=40, eval_every=20, learning_rate=1e-3, lr_schedule="cosine", lr_final_fraction=0.1,
+                      **{k: v for k, v in FAST.items() if k != "learning_rate"})  # fmt: skip
+    rate = learning_rate(cfg)
+    values = np.array([float(rate(s)) for s in range(41)])
+    np.testing.assert_allclose(values[[0, 20, 40]], [1e-3, 0.55e-3, 1e-4], rtol=1e-5)
+    assert np.all(np.diff(values) < 0)
+    assert learning_rate(TrainConfig(learning_rate=2e-4)) == 2e-4
+    train(trajectories, space="ee", model_config=tiny_config(3), train_config=dataclasses.replace(cfg, steps=20),
+          out=tmp_path / "a", split=(None, 4, 4))  # fmt: skip
+    # With a schedule, the total steps shape every step's size: a checkpoint is not resumed under others.
+    with pytest.raises(ValueError, match="other settings"):
+        train(trajectories, space="ee", model_config=tiny_config(3), train_config=cfg, out=tmp_path / "a",
+              split=(None, 4, 4))  # fmt: skip
+    with pytest.raises(ValueError, match="lr_schedule"):
+        TrainConfig(lr_schedule="linear")
 
 
 def test_log_holds_the_metrics(tmp_path, trajectories):

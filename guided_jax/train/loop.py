@@ -42,6 +42,10 @@ class TrainConfig:
     steps: int = 20_000
     batch_size: int | None = None  # 256 for end-effector data, 128 for joint data
     learning_rate: float = 5e-4
+    # "constant" (the paper's), or "cosine": from learning_rate down to lr_final_fraction of it
+    # at ``steps`` (so with cosine, ``steps`` also sets the schedule's length).
+    lr_schedule: str = "constant"
+    lr_final_fraction: float = 0.02
     betas: tuple[float, float] = (0.9, 0.999)
     rec_threshold: float = -3.0  # xi_rec: mean NLL per predicted scalar (normalised units), nats
     kl_threshold: float = 0.5  # xi_kl: mean KL per latent scalar, nats
@@ -62,6 +66,10 @@ class TrainConfig:
             raise ValueError(f"batch_size must be a positive integer, got {self.batch_size}")
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate must be positive, got {self.learning_rate}")
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
+        if not 0 <= self.lr_final_fraction <= 1:
+            raise ValueError(f"lr_final_fraction must be in [0, 1], got {self.lr_final_fraction}")
 
     def resolved(self, space: str) -> "TrainConfig":
         return dataclasses.replace(
@@ -79,8 +87,15 @@ def space_array(data: Dataset, space: str) -> np.ndarray:
     raise ValueError(f"space must be 'ee' or 'joint', got {space!r}")
 
 
+def learning_rate(cfg: TrainConfig) -> float | optax.Schedule:
+    """RAdam's step size: a constant, or a schedule of the step number (cosine decay)."""
+    if cfg.lr_schedule == "cosine":
+        return optax.cosine_decay_schedule(cfg.learning_rate, cfg.steps, alpha=cfg.lr_final_fraction)
+    return cfg.learning_rate
+
+
 def _optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
-    return optax.radam(cfg.learning_rate, b1=cfg.betas[0], b2=cfg.betas[1])
+    return optax.radam(learning_rate(cfg), b1=cfg.betas[0], b2=cfg.betas[1])
 
 
 def _batch_indices(key, step, n: int, batch: int):
@@ -207,10 +222,11 @@ def train(
     validation NLL.
 
     A run folder ``out`` with a ``last.ckpt`` of the same settings is resumed; ``steps`` is the
-    total to reach. ``on_eval(metrics)`` is called after each evaluation and checkpoint.
-    ``max_seconds`` (wall clock of this call) ends the run early at an evaluation, checkpointed:
-    rerunning resumes it. Batches depend only on (seed, step), so a run cut this way and resumed
-    equals an uninterrupted one.
+    total to reach (with a constant learning rate it may change between calls).
+    ``on_eval(metrics)`` is called after each evaluation and checkpoint. ``max_seconds`` (wall
+    clock of this call) ends the run early at an evaluation, checkpointed: rerunning resumes it.
+    Batches depend only on (seed, step), so a run cut this way and resumed equals an
+    uninterrupted one.
 
     ``devices``: ``"all"``, a count or a ``jax.sharding.Mesh`` trains data parallel
     (``make_train_step``; ``batch_size`` a multiple of the device count); the parameters after
@@ -309,8 +325,11 @@ def _load_checkpoint(path: Path, model_header: dict, cfg: TrainConfig, like):
     def like_from_header(header):
         if header.get("kind") != "checkpoint":
             raise ModelFormatError(f"{str(path)!r} is not a training checkpoint")
-        saved = {k: v for k, v in header["train_config"].items() if k != "steps"}
-        if header["model"] != model_header or saved != {k: v for k, v in _jsonable(cfg).items() if k != "steps"}:
+        # Fields added to TrainConfig after a checkpoint was written take their defaults.
+        defaults = _jsonable(TrainConfig())
+        wanted = {k: v for k, v in _jsonable(cfg).items() if k != "steps" or cfg.lr_schedule != "constant"}
+        saved = {k: header["train_config"].get(k, defaults[k]) for k in wanted}
+        if header["model"] != model_header or saved != wanted:
             raise ValueError(
                 f"{str(path)!r} belongs to a run with other settings; use another --out or the same settings"
             )
