@@ -16,6 +16,7 @@ over ``--batch`` goals. Median of ``--repeat`` timed calls after a compiling war
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -47,6 +48,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="compact", choices=sorted(CONFIGS),
                         help="model config (default compact: what the pretrained models use)")  # fmt: skip
+    parser.add_argument("--width", type=int, default=None,
+                        help="embed_dim over the config's (the shipped panda-ee: compact at width 64)")  # fmt: skip
     parser.add_argument("--repeat", type=int, default=20)
     parser.add_argument("--batch", type=int, default=0, help="goals for the vmapped row (0: skip)")
     parser.add_argument("--json", default="benchmarks/out/decode.json")
@@ -56,7 +59,10 @@ def main() -> None:
     if args.sync_dispatch:
         jax.config.update("jax_cpu_enable_async_dispatch", False)
 
-    model = init_model(named_config(args.config, 3), space="ee", robot="panda", key=jax.random.key(0))
+    config = named_config(args.config, 3)
+    if args.width:
+        config = dataclasses.replace(config, embed_dim=args.width)
+    model = init_model(config, space="ee", robot="panda", key=jax.random.key(0))
     start, goal, H = jnp.array([0.3, -0.2, 0.5]), jnp.array([0.5, 0.3, 0.4]), 64
     obstacles = Constraints.create(3, obstacle_centers=[[0.4, 0.0, 0.45], [0.45, 0.2, 0.4], [0.35, -0.1, 0.5]],
                                    obstacle_radii=0.05)  # fmt: skip
@@ -115,7 +121,8 @@ def main() -> None:
     machine = f"{platform.node()} {platform.machine()}, {os.cpu_count()} cores, {jax.devices()[0]}"
     os.makedirs(os.path.dirname(args.json) or ".", exist_ok=True)
     with open(args.json, "w") as f:
-        json.dump({"machine": machine, "jax": jax.__version__, "config": args.config, "rows": rows}, f, indent=1)
+        json.dump({"machine": machine, "jax": jax.__version__, "config": args.config, "width": config.embed_dim,
+                   "rows": rows}, f, indent=1)  # fmt: skip
     print(f"machine: {machine}; wrote {args.json}")
 
 

@@ -1,6 +1,8 @@
 """generate(): bounds on every step, via points, vmap over problems, joint limits, one
 compiled program per shape, beam-search scores, input checks."""
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -9,8 +11,8 @@ import pytest
 from helpers import untrained_ee_model
 
 import guided_jax as gj
-from guided_jax.decode.constraints import Constraints
-from guided_jax.decode.generate import _generate, _joint_range, generate
+from guided_jax.decode.constraints import Box, Constraints
+from guided_jax.decode.generate import _generate, _goal_reach, _joint_range, generate
 from guided_jax.model import init_model, tiny_config
 
 H = 16
@@ -31,17 +33,57 @@ def _traces() -> int:
     return eqx.debug.get_num_traces(_generate.__wrapped__)
 
 
-def test_velocity_and_acceleration_bounds_hold_on_every_step(model):
+@pytest.mark.parametrize("beams, problems", [(1, 1000), (5, 100)])
+def test_velocity_and_acceleration_bounds_hold_on_every_step(model, beams, problems):
     m, data = model
     cons = Constraints.create(3, velocity=(-0.02, 0.02), acceleration=(-0.01, 0.01))
     start, goal = jnp.asarray(data.ee[0, 0]), jnp.asarray(data.ee[0, 0]) + 0.1  # goal reachable at these speeds
-    keys = jax.random.split(jax.random.key(1), 1000)
-    res = jax.vmap(lambda k: generate(m, start, goal, cons, key=k, horizon=H, temperature=2.0))(keys)
-    body = np.asarray(res.trajectory[:, :-1])  # the goal itself is given, not generated
-    vel, acc = np.diff(body, axis=1), np.diff(np.concatenate([body[:, :1], body], axis=1), n=2, axis=1)
+    keys = jax.random.split(jax.random.key(1), problems)
+    res = jax.vmap(lambda k: generate(m, start, goal, cons, key=k, horizon=H, temperature=2.0, beam_size=beams))(keys)
+    # every step, the one into the given goal included (decoding keeps the goal reachable), from rest
+    traj = np.asarray(res.trajectory)
+    vel, acc = np.diff(traj, axis=1), np.diff(np.concatenate([traj[:, :1], traj], axis=1), n=2, axis=1)
     assert np.abs(vel).max() <= 0.02 + 1e-6
     assert np.abs(acc).max() <= 0.01 + 1e-6
+    assert bool(res.satisfied.acceleration.all()) and bool(res.satisfied.velocity.all())
+    assert bool(res.satisfied.feasible.all())
     assert np.isfinite(np.asarray(res.log_prob)).all()
+
+
+def test_goal_reach_interval_ends_where_the_extreme_motions_just_reach_the_goal():
+    """From the interval's lower end, full acceleration (capped at the top speed) for the
+    remaining steps ends exactly on the goal; from its upper end, full braking does."""
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        r, x_t, goal = int(rng.integers(1, 30)), rng.normal(size=3), rng.normal(size=3)
+        v_hi, a_hi = rng.uniform(0.05, 0.3, 3), rng.uniform(0.01, 0.05, 3)
+        v_lo, a_lo = -rng.uniform(0.05, 0.3, 3), -rng.uniform(0.01, 0.05, 3)
+        velocity, acceleration = Box(jnp.asarray(v_lo), jnp.asarray(v_hi)), Box(jnp.asarray(a_lo), jnp.asarray(a_hi))
+        low, high = _goal_reach(jnp.asarray(x_t), jnp.asarray(goal), r, velocity, acceleration, 32)
+        for x_j, a, v_cap, cap in ((low, a_hi, v_hi, np.minimum), (high, a_lo, v_lo, np.maximum)):
+            x, u = np.asarray(x_j, np.float64), np.asarray(x_j, np.float64) - x_t
+            for _ in range(r):
+                u = cap(u + a, v_cap)
+                x = x + u
+            np.testing.assert_allclose(x, goal, atol=1e-5)
+    unbounded = Box(jnp.full(3, -jnp.inf), jnp.full(3, jnp.inf))
+    low, high = _goal_reach(jnp.zeros(3), jnp.ones(3), 5, unbounded, unbounded, 8)
+    assert np.all(np.isneginf(low)) and np.all(np.isposinf(high))
+
+
+def test_an_acceleration_bound_alone_still_reaches_a_far_goal(model):
+    """The goal is fixed, so the last samples must brake into it: without the reachability
+    interval, samples drift at the model's pace and the step into the goal breaks the bound."""
+    m, data = model
+    cons = Constraints.create(3, acceleration=(-0.004, 0.004))
+    start = jnp.asarray(data.ee[0, 0])
+    goal = start + jnp.array([0.2, -0.15, 0.1])
+    keys = jax.random.split(jax.random.key(3), 200)
+    res = jax.vmap(lambda k: generate(m, start, goal, cons, key=k, horizon=H, temperature=2.0))(keys)
+    traj = np.asarray(res.trajectory)
+    acc = np.diff(np.concatenate([traj[:, :1], traj], axis=1), n=2, axis=1)
+    assert np.abs(acc).max() <= 0.004 + 1e-6
+    assert bool(res.satisfied.acceleration.all())
 
 
 def test_position_box_holds(model):
@@ -198,8 +240,9 @@ def test_streaming_keeps_joint_limits_and_takes_items(joint_model):
 
 
 def test_beam_scores_are_monotone_in_the_penalty(model):
-    from guided_jax.decode.beam import score_candidates
+    from guided_jax.decode.beam import OBSTACLE_LOOKAHEAD, score_candidates
     from guided_jax.decode.cache import init_cache
+    from guided_jax.decode.constraints import SEARCH_MARGIN
     from guided_jax.decode.generate import _normalised, latent
 
     m, data = model
@@ -209,28 +252,38 @@ def test_beam_scores_are_monotone_in_the_penalty(model):
     z = latent(m, start, goal, jax.random.key(0), jnp.zeros((H, 3)), H, False)
     _, mean, std = init_cache(m.cvae.decoder, z, s, norm.encode(goal), H, H)
     keys = jax.random.split(jax.random.key(15), S)[None]  # one beam, S candidates
+    a = np.asarray(start)
+    centre = a + 3 * (np.asarray(norm.decode(mean)) - a)  # ahead on the predicted direction
 
     def totals(weight, radius):
-        cons = Constraints.create(
-            3, obstacle_centers=[norm.decode(mean)], obstacle_radii=radius, obstacle_weight=weight
-        )
+        cons = Constraints.create(3, obstacle_centers=[centre], obstacle_radii=radius, obstacle_weight=weight)
         ncons = _normalised(cons, norm.mean, norm.scale)
         args = (keys, mean[None], std[None], s[None], s[None], jnp.array([-1.5]), 1, ncons, cons, norm, 2.0, None)
-        cand, _, logp, total = jax.jit(score_candidates)(*args)
+        score = functools.partial(score_candidates, goal=norm.encode(goal), horizon=H)
+        cand, _, logp, total = jax.jit(score)(*args)
         return np.asarray(norm.decode(cand[0])), np.asarray(logp[0]), np.asarray(total[0])
 
     cand, logp, _ = totals(0.0, 1.0)
-    # the penalty sees the swept step start -> candidate: its distance to the sphere's centre
-    centre, a = np.asarray(norm.decode(mean)), np.asarray(start)
-    t = np.clip((cand - a) @ (centre - a) / np.maximum(((cand - a) ** 2).sum(-1), 1e-12), 0, 1)
-    distance = np.linalg.norm(a + t[:, None] * (cand - a) - centre, axis=-1)
-    radius = float(np.median(distance))  # half the candidates' steps enter the sphere
-    inside, outside = distance < 0.8 * radius, distance > 1.01 * radius  # clear of float32 rounding at the rim
+    # the penalty sees the swept step start -> candidate and the step after it (constant velocity,
+    # OBSTACLE_LOOKAHEAD steps here), against the sphere grown by SEARCH_MARGIN
+    after = cand + min(H - 3, OBSTACLE_LOOKAHEAD) * (cand - a)
+    distance = np.minimum(_segment_distance(a, cand, centre), _segment_distance(cand, after, centre))
+    radius = float(np.quantile(distance, 0.3)) / (1 + SEARCH_MARGIN)  # ~30 % of the candidates' steps enter it
+    grown = radius * (1 + SEARCH_MARGIN)
+    inside, outside = distance < 0.8 * grown, distance > 1.01 * grown  # clear of float32 rounding at the rim
+    assert inside.sum() >= 3 and outside.sum() >= 3
     scores = [totals(w, radius)[2] for w in (0.0, 10.0, 100.0, 1000.0, 1e4)]
     np.testing.assert_allclose(scores[0], -1.5 + logp, rtol=1e-6)  # no penalty: beam score + log-density
     for lighter, heavier in zip(scores, scores[1:]):
         assert (heavier[inside] < lighter[inside]).all()
         np.testing.assert_array_equal(heavier[outside], lighter[outside])
+
+
+def _segment_distance(a, b, c):
+    """Distance from ``c`` to each segment ``a -> b`` (broadcasting rows)."""
+    ab = b - a
+    t = np.clip(((c - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0, 1)
+    return np.linalg.norm(a + t[..., None] * ab - c, axis=-1)
 
 
 BAD_CALLS = [

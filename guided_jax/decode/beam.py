@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -33,6 +34,17 @@ def candidate_draws(keys, d: int):
     return jax.vmap(jax.vmap(lambda k: uniform(k, (d,))))(keys)
 
 
+# Obstacle search (paper §II-E's beam search, made robust for sharp models; measured in
+# benchmarks/RESULTS.md): the penalty also sees the step after a candidate, extrapolated at
+# constant velocity for up to OBSTACLE_LOOKAHEAD steps (the last sample's: its step into the goal),
+# and beams whose predicted step comes within (1 + NEAR_MARGIN) radii of a sphere draw every
+# other candidate from an EXPLORE_NEAR_OBSTACLES times wider predictive. Scores stay
+# log p - penalty under the model's own predictive.
+OBSTACLE_LOOKAHEAD = 10
+EXPLORE_NEAR_OBSTACLES = 3.0
+NEAR_MARGIN = 0.5
+
+
 def step_draws(key, beams: int, candidates: int, d: int):
     """The draws (beams, candidates, d) of one beam-search step from its key: drawn for every
     step before the scan, where one batched threefry costs far less than one per step."""
@@ -40,31 +52,55 @@ def step_draws(key, beams: int, candidates: int, d: int):
     return candidate_draws(keys.reshape(beams, candidates), d)
 
 
-def score_candidates(keys, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics):
+def score_candidates(keys, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics, *, goal,
+                     horizon):  # fmt: skip
     """R guided candidates for each of B beams and their total scores.
 
     ``keys`` (B, R); per beam ``mean``/``std``/``x_t``/``x_prev`` (B, d) and ``score`` (B,).
     Returns candidates (B, R, d), feasibility (B, R), their log-density under the model's
-    predictive (B, R), and beam score + log-density - obstacle penalty (B, R).
+    predictive (B, R), and beam score + log-density - obstacle penalty (B, R). ``goal`` (d,,
+    normalised) is sample ``horizon - 1``, kept reachable under acceleration bounds.
     """
     u = candidate_draws(keys, mean.shape[-1])
-    return score_draws(u, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics)
+    return score_draws(u, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics, goal=goal,
+                       horizon=horizon)  # fmt: skip
 
 
-def score_draws(u, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics):
+def score_draws(u, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics, *, goal, horizon):
     """:func:`score_candidates` from the candidates' uniform draws ``u`` (B, R, d)."""
 
     def guided(mean, std, x_t, x_prev):
-        return _guided(mean, std, x_t, x_prev, j, ncons, norm.scale, temperature)
+        return _guided(mean, std, x_t, x_prev, j, ncons, norm.scale, temperature, goal, horizon)
 
     def end_effector(x):  # x (d,) normalised -> (3,) end-effector position (m)
         return _end_effector(norm.decode(x)[None], kinematics)[0]
 
     g = jax.vmap(guided)(mean, std, x_t, x_prev)  # per beam (B, d): shared by its R candidates
-    cand = _guided_draw(u, jax.tree.map(lambda a: a[:, None], g))  # all B x R at once: no vmap
+    per_candidate = jax.tree.map(lambda a: a[:, None], g)
+    ahead = jnp.clip(horizon - 2 - j, 0, OBSTACLE_LOOKAHEAD)
+    last = j >= horizon - 2
+
+    def step_after(x, x_t):  # (..., d): where the step after sample x leads (normalised)
+        return jnp.where(last, goal, x + ahead * (x - x_t))
+
+    ee_t = jax.vmap(end_effector)(x_t)
+    ee_mean = jax.vmap(end_effector)(g.mean)
+    near_spheres = eqx.tree_at(  # geometry only: unit weights
+        lambda o: (o.radius, o.weight), cons.obstacles,
+        (cons.obstacles.radius * (1 + NEAR_MARGIN), jnp.ones_like(cons.obstacles.radius)),
+    )  # fmt: skip
+    near = near_spheres.penalty(ee_mean, ee_t) + near_spheres.penalty(
+        jax.vmap(end_effector)(step_after(g.mean, x_t)), ee_mean
+    )  # (B,): > 0 where the predicted step nears a sphere
+    odd = jnp.arange(u.shape[1]) % 2 == 1
+    widen = jnp.where((near > 0)[:, None] & odd[None], EXPLORE_NEAR_OBSTACLES, 1.0)  # (B, R)
+    per_candidate = per_candidate._replace(std=per_candidate.std * widen[..., None])
+    cand = _guided_draw(u, per_candidate)  # all B x R at once: no vmap
     ok = jnp.broadcast_to(g.feasible[:, None], u.shape[:2])
     cand_logp = -gaussian_nll(cand, mean[:, None], std[:, None]).sum(-1)
-    penalty = cons.obstacles.penalty(jax.vmap(jax.vmap(end_effector))(cand), jax.vmap(end_effector)(x_t)[:, None])
+    ee_cand = jax.vmap(jax.vmap(end_effector))(cand)
+    beyond = jax.vmap(jax.vmap(end_effector))(step_after(cand, x_t[:, None]))
+    penalty = cons.obstacles.penalty(ee_cand, ee_t[:, None]) + cons.obstacles.penalty(beyond, ee_cand)
     return cand, ok, cand_logp, score[:, None] + cand_logp - penalty
 
 
@@ -88,7 +124,7 @@ def beam_generate(
         cache, mean, std, x_t, x_prev, score, logp, body, feasible = state
         j, u = inputs
         cand, cand_ok, cand_logp, total = score_draws(
-            u, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics
+            u, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics, goal=g, horizon=horizon
         )  # (S, S, d), (S, S), (S, S), (S, S)
         first = (j == 1) & (jnp.arange(S) > 0)  # all beams start equal: only beam 0 proposes
         total = jnp.where(first[:, None], NEG, total).reshape(-1)

@@ -116,8 +116,9 @@ def cbs_generate(
             keys = jax.random.split(k, S * R).reshape(S, R)
             k_ctrl, k_free = keys[:, :1], keys[:, 1:]
         args = (mean, std, x_t, x_prev, score, j)
-        controlled = score_candidates(k_ctrl, *args, ncons, cons, norm, temperature, kinematics)
-        decoder_only = score_candidates(k_free, *args, free, cons, norm, temperature, kinematics)
+        reach = dict(goal=g, horizon=horizon)
+        controlled = score_candidates(k_ctrl, *args, ncons, cons, norm, temperature, kinematics, **reach)
+        decoder_only = score_candidates(k_free, *args, free, cons, norm, temperature, kinematics, **reach)
         cand, cand_ok, cand_logp, total = (jnp.concatenate(pair, axis=1) for pair in zip(controlled, decoder_only))
         # (S, R, d), (S, R), (S, R), (S, R)
         done = met.sum(-1) == n_via  # the parent has met every via point

@@ -302,6 +302,9 @@ class ViaPoints(eqx.Module):
             raise ValueError(f"via point times must be distinct; {unique[counts > 1].tolist()} appear more than once")
 
 
+SEARCH_MARGIN = 0.10  # the penalty starts 10 % of a radius outside each sphere (benchmarks/RESULTS.md)
+
+
 class Spheres(eqx.Module):
     """Up to O spheres (end-effector space, m): ``center`` (O, 3), ``radius`` (O,), ``active``
     (O,), and per sphere the penalty weight gamma of the beam-search score (paper §II-E)."""
@@ -331,14 +334,15 @@ class Spheres(eqx.Module):
             raise ValueError(f"obstacle weight must be non-negative, got {weight.tolist()}")
 
     def penalty(self, point: Float[Array, "*B 3"], previous: Float[Array, "*B 3"] | None = None) -> Float[Array, "*B"]:
-        """``sum_o gamma_o * max(radius_o² - d_o², 0)`` (0 outside every sphere), where d_o is the
+        """``sum_o gamma_o * max(r_o² - d_o², 0)`` (0 outside every sphere), where d_o is the
         distance from ``center_o`` to ``point`` (paper §II-E) or, given the ``previous`` sample, to
-        the segment ``previous -> point`` (the swept step: a step may not jump through a sphere).
-        Any leading shape (broadcasting ``point`` with ``previous``): one penalty per point."""
+        the segment ``previous -> point`` (the swept step: a step may not jump through a sphere),
+        and r_o is ``radius_o`` grown by ``SEARCH_MARGIN`` (a beam grazing it still clears the
+        sphere itself). Any leading shape (broadcasting ``point`` with ``previous``)."""
         point = point[..., None, :]  # (*B, 1, 3) against the centres (O, 3)
         nearest = point if previous is None else nearest_on_segment(previous[..., None, :], point, self.center)
         diff = nearest - self.center
-        depth = jnp.square(self.radius) - _dot3(diff, diff)  # (*B, O)
+        depth = jnp.square(self.radius * (1 + SEARCH_MARGIN)) - _dot3(diff, diff)  # (*B, O)
         return jnp.sum(jnp.where(self.active, self.weight * jnp.maximum(depth, 0.0), 0.0), axis=-1)
 
 

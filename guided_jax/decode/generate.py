@@ -87,8 +87,35 @@ class Guided(NamedTuple):
     feasible: Bool[Array, ""]
 
 
-def _guided(mean, std, x_t, x_prev, j, cons: Constraints, scale, temperature) -> Guided:
-    """The guided predictive of sample x_j from the model's ``mean``/``std`` (d,)."""
+def _goal_reach(x_t, goal, remaining, velocity: Box, acceleration: Box, horizon: int) -> tuple[Array, Array]:
+    """The interval of x_j (d,) from which ``goal`` stays reachable ``remaining`` (r) steps later
+    under the velocity and acceleration bounds (any final velocity).
+
+    From velocity u = x_j - x_t, the farthest end point in +direction takes every later step at
+    min(u + l a, v) (a, v: the upper bounds): a concave, increasing function of u, equal to the
+    minimum over k = 0..r of x_t + (1 + k) u + a k (k + 1) / 2 + (r - k) v (k uncapped steps). It
+    reaches the goal iff u >= the largest of the k lines' roots; the lower side is the mirror
+    image. Exact for lower <= 0 <= upper bounds; unbounded without velocity and acceleration bounds.
+    """
+    r = jnp.maximum(remaining, 1).astype(x_t.dtype)
+    k = jnp.arange(horizon, dtype=x_t.dtype)[:, None]  # (H, 1); only k <= r count
+    gap = goal - x_t
+
+    def root(a, v):  # (H, d): u at which line k meets the goal
+        ramp = jnp.where(k == 0, 0.0, a * (0.5 * k * (k + 1)))  # 0 * inf is 0 here, not NaN
+        cruise = jnp.where(k == r, 0.0, v * (r - k))
+        return (gap - ramp - cruise) / (1 + k)
+
+    valid = k <= r
+    low = jnp.where(valid, root(acceleration.upper, velocity.upper), -jnp.inf).max(0)
+    high = jnp.where(valid, root(acceleration.lower, velocity.lower), jnp.inf).min(0)
+    return x_t + low, x_t + high
+
+
+def _guided(mean, std, x_t, x_prev, j, cons: Constraints, scale, temperature, goal, horizon) -> Guided:
+    """The guided predictive of sample x_j from the model's ``mean``/``std`` (d,); ``goal`` is
+    x_{horizon-1}, which must stay reachable under the velocity and acceleration bounds
+    (``_goal_reach``); ``horizon`` is a Python int."""
     std = std * temperature
     via_mean, via_var = _via_factor(cons, scale, j, x_t)
     exact = via_var == 0.0
@@ -102,9 +129,17 @@ def _guided(mean, std, x_t, x_prev, j, cons: Constraints, scale, temperature) ->
     upper = jnp.minimum(
         cons.position.upper, jnp.minimum(x_t + cons.velocity.upper, 2 * x_t - x_prev + cons.acceleration.upper)
     )
-    feasible = (lower <= upper).all()
+    # An interval narrowed to a point (braking at full deceleration, say) may cross by float32
+    # rounding: within the tolerance of the satisfaction check it still counts as one point.
+    slack = VIA_TOLERANCE / scale
+    feasible = (lower <= upper + slack).all()
     compromise = 0.5 * (lower + upper)  # empty interval: the middle of the two violated bounds
     lower, upper = jnp.where(lower <= upper, lower, compromise), jnp.where(lower <= upper, upper, compromise)
+    # Keep the goal reachable inside this step's bounds; if it no longer is (bounds tightened
+    # mid-motion, say), the bounds win and the step goes as far towards the goal as they allow.
+    reach_lower, reach_upper = _goal_reach(x_t, goal, horizon - 1 - j, cons.velocity, cons.acceleration, horizon)
+    feasible &= ((reach_lower <= upper + slack) & (reach_upper >= lower - slack)).all()
+    lower, upper = jnp.clip(reach_lower, lower, upper), jnp.clip(reach_upper, lower, upper)
     return Guided(post_mean, post_std, lower, upper, feasible)
 
 
@@ -174,7 +209,7 @@ def plain_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, 
     def step(carry, inputs):
         cache, mean, std, x_t, x_prev = carry
         j, u = inputs
-        guided = _guided(mean, std, x_t, x_prev, j, ncons, norm.scale, temperature)
+        guided = _guided(mean, std, x_t, x_prev, j, ncons, norm.scale, temperature, g, horizon)
         x, feasible = _guided_draw(u, guided), guided.feasible
         logp = -gaussian_nll(x, mean, std).sum()
         cache, next_mean, next_std = decode_step(cvae.decoder, cache, x)

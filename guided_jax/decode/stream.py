@@ -198,7 +198,7 @@ def _step(model, state: StreamState, cons: Constraints, observed, use_observed, 
     u = state.draws[jnp.minimum(j - 1, state.draws.shape[0] - 1)][None]  # (1 beam, R candidates, d)
     cand, ok, _, total = score_draws(
         u, mean[None], std[None], token[None], state.previous[None], state.score[None], j, ncons, cons, norm,
-        state.temperature, kinematics,
+        state.temperature, kinematics, goal=state.goal, horizon=horizon,
     )  # fmt: skip
     best = jnp.argmax(total[0])
     x = cand[0, best]
