@@ -5,7 +5,8 @@ each candidate's total score is its beam's score plus the candidate's log-densit
 model's predictive, minus the obstacle penalty ``gamma * sum max(delta² - d², 0)``, d the
 distance from the sphere's centre o to the end effector's step (the segment from the beam's last
 position to the candidate: paper §II-E's |ee - o| for a step that ends nearest to o, and a step
-that would jump through a sphere between two samples outside it is penalised too).
+that would jump through a sphere between two samples outside it is penalised too), plus the
+same for the step after the candidate and the search aids described at ``OBSTACLE_LOOKAHEAD``.
 The top S of the S × S extensions continue: one ``top_k`` over the flattened axis and one
 gather of every state array (the KV caches included) by the parents' indices. With S = 1 and
 no obstacles it draws exactly what plain sampling draws with the same key (tested).

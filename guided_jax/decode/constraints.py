@@ -11,9 +11,11 @@ bounds are ±inf. :meth:`Constraints.create` builds the same value from keyword 
 Per generated step the bounds intersect into one interval per dimension (SPEC §3):
 position ``x in [p_lo, p_hi]``, velocity ``(x - x_t) / dt in [v_lo, v_hi]`` and acceleration
 ``(x - 2 x_t + x_{t-1}) / dt² in [a_lo, a_hi]`` all bound the next sample x, so the guided
-predictive stays one truncated diagonal Gaussian. Velocity and acceleration bounds are per
-step by default (``dt = 1``, as paper Table I); pass ``dt`` to give them per second. Inside a
-``Constraints`` value they are stored per step.
+predictive stays one truncated diagonal Gaussian. Decoding also narrows that interval to the
+samples from which the fixed goal stays reachable under the velocity and acceleration bounds
+(``generate._goal_reach``), so they hold on the step into the goal. Velocity and
+acceleration bounds are per step by default (``dt = 1``, as paper Table I); pass ``dt`` to
+give them per second. Inside a ``Constraints`` value they are stored per step.
 
 Every constructor checks its values when they are concrete (not under ``jit``/``vmap``) and
 raises ``ValueError`` naming the argument and what is allowed.

@@ -4,7 +4,8 @@ The latent comes from the prior ``p(z | x_1, x_T)`` or from the posterior of a d
 the decoder then runs KV-cached in one ``lax.scan``. At each step the predictive Gaussian is
 multiplied by the next via point's Gaussian (paper §II-E: Brownian bridge or Gaussian
 likelihood) and truncated to the intersection of the position, velocity and acceleration
-bounds, then sampled exactly. Everything is in normalised units inside, physical outside.
+bounds (narrowed to keep the goal reachable under the latter two), then sampled exactly.
+Everything is in normalised units inside, physical outside.
 """
 
 from __future__ import annotations
