@@ -62,7 +62,7 @@ _CPU = dict(batch_size=64)
 RECIPES: dict[str, Recipe] = {
     # Trained on one GPU (H200, 4 runs sharing it): stopped by a 7.5-minute limit at 17,500 steps.
     "panda-ee": Recipe(("panda",), "ee", steps=20_000, lr_schedule="cosine", model_overrides={"embed_dim": 64},
-                       note="Panda end-effector positions (m)"),
+                       note="Panda end-effector positions (m); trained on one H100 (sharing it with three other runs)"),
     "panda-joint": Recipe(("panda",), "joint", steps=2_750, **_CPU, note="Panda joint positions (rad)"),
     "iiwa-joint": Recipe(("iiwa",), "joint", steps=2_000, **_CPU, note="KUKA LBR iiwa joint positions (rad)"),
     "multi-ee": Recipe(("iiwa", "ur5e", "sawyer"), **_MULTI, steps=3_000, **_CPU,
