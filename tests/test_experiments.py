@@ -78,3 +78,15 @@ def test_unknown_experiment_is_named():
     with pytest.raises(ValueError, match="experiment must be one of"):
         run_experiment("nope", "/tmp/x")
     assert len(EXPERIMENTS) == 6
+
+
+def test_beam_search_clears_a_sphere_on_the_shipped_models_own_path(tmp_path, monkeypatch):
+    """The shipped panda-ee is confident enough that the paper's beam search alone grazed the
+    sphere in a third of these problems (experiments/RESULTS.md, Obstacles); the search aids
+    (look-ahead, near-sphere exploration, margin) must keep every problem clear."""
+    monkeypatch.setenv("GUIDED_JAX_DATA", str(tmp_path / "data"))
+    results = run_experiment("obstacles", tmp_path / "obstacles", problems=16)
+    for source in ("posterior", "prior"):
+        assert results[source]["unadapted_collides"] == 1.0
+        assert results[source]["success_rate_segments"] == 1.0, results[source]
+        assert results[source]["goal_error_m"]["median"] < 0.01
