@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import functools
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -43,7 +42,7 @@ def candidate_draws(keys, d: int):
 # log p - penalty under the model's own predictive.
 OBSTACLE_LOOKAHEAD = 10
 EXPLORE_NEAR_OBSTACLES = 3.0
-NEAR_MARGIN = 0.5
+NEAR_MARGIN = 0.65  # 1.5 radii grown by the 10 % SEARCH_MARGIN, as measured
 
 
 def step_draws(key, beams: int, candidates: int, d: int):
@@ -60,7 +59,7 @@ def score_candidates(keys, mean, std, x_t, x_prev, score, j, ncons, cons, norm, 
     ``keys`` (B, R); per beam ``mean``/``std``/``x_t``/``x_prev`` (B, d) and ``score`` (B,).
     Returns candidates (B, R, d), feasibility (B, R), their log-density under the model's
     predictive (B, R), and beam score + log-density - obstacle penalty (B, R). ``goal`` (d,,
-    normalised) is sample ``horizon - 1``, kept reachable under acceleration bounds.
+    normalised) is sample ``horizon - 1``, kept reachable under velocity and acceleration bounds.
     """
     u = candidate_draws(keys, mean.shape[-1])
     return score_draws(u, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics, goal=goal,
@@ -77,31 +76,35 @@ def score_draws(u, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperat
         return _end_effector(norm.decode(x)[None], kinematics)[0]
 
     g = jax.vmap(guided)(mean, std, x_t, x_prev)  # per beam (B, d): shared by its R candidates
-    per_candidate = jax.tree.map(lambda a: a[:, None], g)
     ahead = jnp.clip(horizon - 2 - j, 0, OBSTACLE_LOOKAHEAD)
     last = j >= horizon - 2
+    obstacles = cons.obstacles
+    any_obstacle = obstacles.active.any()  # without one, the obstacle terms below are skipped
 
     def step_after(x, x_t):  # (..., d): where the step after sample x leads (normalised)
         return jnp.where(last, goal, x + ahead * (x - x_t))
 
-    ee_t = jax.vmap(end_effector)(x_t)
-    ee_mean = jax.vmap(end_effector)(g.mean)
-    near_spheres = eqx.tree_at(  # geometry only: unit weights
-        lambda o: (o.radius, o.weight), cons.obstacles,
-        (cons.obstacles.radius * (1 + NEAR_MARGIN), jnp.ones_like(cons.obstacles.radius)),
-    )  # fmt: skip
-    near = near_spheres.penalty(ee_mean, ee_t) + near_spheres.penalty(
-        jax.vmap(end_effector)(step_after(g.mean, x_t)), ee_mean
-    )  # (B,): > 0 where the predicted step nears a sphere
-    odd = jnp.arange(u.shape[1]) % 2 == 1
-    widen = jnp.where((near > 0)[:, None] & odd[None], EXPLORE_NEAR_OBSTACLES, 1.0)  # (B, R)
+    def widening():  # (B, R): odd candidates of beams whose predicted step nears a sphere
+        ee_t, ee_mean = jax.vmap(end_effector)(x_t), jax.vmap(end_effector)(g.mean)
+        ee_after = jax.vmap(end_effector)(step_after(g.mean, x_t))
+        grow = 1 + NEAR_MARGIN
+        near = obstacles.near(ee_mean, ee_t, grow) | obstacles.near(ee_after, ee_mean, grow)  # (B,)
+        odd = jnp.arange(u.shape[1]) % 2 == 1
+        return jnp.where(near[:, None] & odd[None], EXPLORE_NEAR_OBSTACLES, 1.0)
+
+    def penalty(cand):  # (B, R): the candidate's swept step and the step after it
+        ee_t, ee_cand = jax.vmap(end_effector)(x_t), jax.vmap(jax.vmap(end_effector))(cand)
+        after = jax.vmap(jax.vmap(end_effector))(step_after(cand, x_t[:, None]))
+        return obstacles.penalty(ee_cand, ee_t[:, None]) + obstacles.penalty(after, ee_cand)
+
+    ones, zeros = jnp.ones(u.shape[:2], u.dtype), jnp.zeros(u.shape[:2], u.dtype)
+    widen = jax.lax.cond(any_obstacle, widening, lambda: ones)
+    per_candidate = jax.tree.map(lambda a: a[:, None], g)
     per_candidate = per_candidate._replace(std=per_candidate.std * widen[..., None])
     cand = _guided_draw(u, per_candidate)  # all B x R at once: no vmap
     ok = jnp.broadcast_to(g.feasible[:, None], u.shape[:2])
     cand_logp = -gaussian_nll(cand, mean[:, None], std[:, None]).sum(-1)
-    ee_cand = jax.vmap(jax.vmap(end_effector))(cand)
-    beyond = jax.vmap(jax.vmap(end_effector))(step_after(cand, x_t[:, None]))
-    penalty = cons.obstacles.penalty(ee_cand, ee_t[:, None]) + cons.obstacles.penalty(beyond, ee_cand)
+    penalty = jax.lax.cond(any_obstacle, penalty, lambda _: zeros, cand)
     return cand, ok, cand_logp, score[:, None] + cand_logp - penalty
 
 

@@ -341,11 +341,19 @@ class Spheres(eqx.Module):
         the segment ``previous -> point`` (the swept step: a step may not jump through a sphere),
         and r_o is ``radius_o`` grown by ``SEARCH_MARGIN`` (a beam grazing it still clears the
         sphere itself). Any leading shape (broadcasting ``point`` with ``previous``)."""
+        depth = self._depth(point, previous, 1 + SEARCH_MARGIN)
+        return jnp.sum(jnp.where(self.active, self.weight * jnp.maximum(depth, 0.0), 0.0), axis=-1)
+
+    def near(self, point: Float[Array, "*B 3"], previous: Float[Array, "*B 3"], grow: float) -> Bool[Array, "*B"]:
+        """Whether the segment ``previous -> point`` enters some active sphere grown ``grow`` times."""
+        return (self.active & (self._depth(point, previous, grow) > 0)).any(axis=-1)
+
+    def _depth(self, point, previous, grow: float) -> Float[Array, "*B O"]:
+        """``(grow r_o)² - d_o²``: d_o from each centre to ``point``, or to the segment from ``previous``."""
         point = point[..., None, :]  # (*B, 1, 3) against the centres (O, 3)
         nearest = point if previous is None else nearest_on_segment(previous[..., None, :], point, self.center)
         diff = nearest - self.center
-        depth = jnp.square(self.radius * (1 + SEARCH_MARGIN)) - _dot3(diff, diff)  # (*B, O)
-        return jnp.sum(jnp.where(self.active, self.weight * jnp.maximum(depth, 0.0), 0.0), axis=-1)
+        return jnp.square(self.radius * grow) - _dot3(diff, diff)
 
 
 def nearest_on_segment(a: Float[Array, "*B 3"], b: Float[Array, "*B 3"], c: Float[Array, "*B 3"]) -> Array:
