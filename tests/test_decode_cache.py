@@ -59,3 +59,34 @@ def test_scanned_mean_path_equals_greedy_recomputation(variant):
     start, goal = jnp.array([0.1, -0.2, 0.3]), jnp.array([1.0, 0.5, -0.5])
     fast = jax.jit(mean_path, static_argnums=4)(cvae.decoder, z, start, goal, 14)
     np.testing.assert_allclose(fast, greedy_decode(cvae, start, goal, z, 14), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("num_latents", [1, 2])
+def test_beam_steps_equal_single_steps_of_each_beam(num_latents):
+    """decode_beams (a leading beam axis, one einsum for all beams) after select_beams equals
+    decode_step of each beam's own history; one beam keeps the unbatched cache."""
+    from guided_jax.decode.cache import decode_beams, select_beams, tile_beams
+
+    config = dataclasses.replace(tiny_config(3), num_latents=num_latents, velocity_tokens=True)
+    decoder = init_model(config, space="ee", robot="panda", key=jax.random.key(7)).cvae.decoder
+    z = jax.random.normal(jax.random.key(8), (num_latents, config.latent_dim))
+    start, goal, horizon, beams = jnp.zeros(3), jnp.ones(3), 8, 3
+    cache, _, _ = init_cache(decoder, z, start, goal, horizon, horizon)
+    tokens = jax.random.normal(jax.random.key(9), (horizon - 2, beams, 3))
+    parents = jnp.array([[0, 0, 0], [2, 0, 1], [1, 1, 2], [0, 2, 2], [2, 1, 0], [1, 0, 2]])
+    batched = tile_beams(cache, beams)
+    histories = [[] for _ in range(beams)]  # each beam's tokens since the start
+    for step in range(horizon - 3):
+        batched = select_beams(batched, parents[step])
+        histories = [histories[int(p)] + [tokens[step, b]] for b, p in enumerate(parents[step])]
+        batched, mean, std = jax.jit(decode_beams)(decoder, batched, tokens[step])
+        for b in range(beams):
+            single = cache
+            for token in histories[b]:
+                single, single_mean, single_std = decode_step(decoder, single, token)
+            np.testing.assert_allclose(mean[b], single_mean, rtol=1e-5, atol=1e-5)
+            np.testing.assert_allclose(std[b], single_std, rtol=1e-5, atol=1e-6)
+    one = tile_beams(cache, 1)
+    assert one.keys[0].shape == cache.keys[0].shape  # no beam axis for a single beam
+    one, mean, _ = decode_beams(decoder, select_beams(one, jnp.array([0])), tokens[0, :1])
+    np.testing.assert_allclose(mean[0], decode_step(decoder, cache, tokens[0, 0])[1], rtol=1e-6, atol=1e-6)

@@ -1,9 +1,10 @@
 """KV-cached autoregressive decoding: one token per step, an explicit cache pytree.
 
 The decoder's causal self-attention keys and values of every written token are kept in one
-array per layer, ``(heads, head_dim, capacity)``, written once per token after all layers
-with ``dynamic_update_slice`` (each layer attends to the cached positions plus the new token's
-own key and value, so the cache is only read in between). Positions come last, so that both
+array per layer, ``(heads, head_dim, capacity)`` (beams: a leading beam axis), and each layer
+writes its new token's key and value with ``dynamic_update_slice`` before attending over
+positions 0 .. p (writing first lets XLA update the carried cache in place; reading it first
+made XLA copy each cache array twice per step). Positions come last, so that both
 attention products of one query run over contiguous positions (measured 4-5x faster on CPU
 than positions before heads, whose small per-head products XLA transposes first); one array
 per layer rather than one stack keeps each layer's slice and each beam's gather contiguous
@@ -48,31 +49,28 @@ def _residual(block: ResidualAttention, h, out):
     return h + out if block.pre_norm else block.norm(h + out)
 
 
-def _self_attention(block: ResidualAttention, h, x, keys, values, visible, k, v):
-    """Causal self-attention of the new token (query from ``x``, the block's input) onto the
-    cached ``keys``/``values`` (H, dh, S) where ``visible`` and onto its own ``k``/``v`` (H, dh):
-    the cache is only read here, and written once after all layers."""
+def _self_attention(block: ResidualAttention, h, x, keys, values, p):
+    """Causal self-attention of the new token(s) (query from ``x`` (..., D), the block's input)
+    onto ``keys``/``values`` (..., H, dh, S), which already hold the new token at position ``p``:
+    positions 0 .. p are visible. Leading axes (beams) are batched by the einsums, not by vmap."""
     attention = block.attention
-    q = attention.query(x).reshape(attention.heads, -1) * (1.0 / math.sqrt(k.shape[-1]))
-    scores = jnp.where(visible[None], jnp.einsum("hd,hds->hs", q, keys), NEG_INF)  # (H, S)
-    own = jnp.sum(q * k, axis=-1)  # (H,)
-    top = jnp.maximum(scores.max(axis=-1), own)
-    weights, own_weight = jnp.exp(scores - top[:, None]), jnp.exp(own - top)
-    total = weights.sum(axis=-1) + own_weight
-    mixed = (jnp.einsum("hs,hds->hd", weights, values) + own_weight[:, None] * v) / total[:, None]
+    q = attention.query(x).reshape(*x.shape[:-1], attention.heads, -1) * (1.0 / math.sqrt(keys.shape[-2]))
+    visible = jnp.arange(keys.shape[-1]) <= p
+    scores = jnp.where(visible, jnp.einsum("...hd,...hds->...hs", q, keys), NEG_INF)  # (..., H, S)
+    weights = jnp.exp(scores - scores.max(axis=-1, keepdims=True))
+    mixed = jnp.einsum("...hs,...hds->...hd", weights, values) / weights.sum(axis=-1)[..., None]
     return _residual(block, h, attention.out(mixed.reshape(h.shape)))
 
 
 def _cross_attention(block: ResidualAttention, h, keys, values):
-    """Attention of ``h`` (D,) onto the latent's ``keys``/``values`` (H, dh, K)."""
+    """Attention of ``h`` (..., D) onto the latent's ``keys``/``values`` (H, dh, K)."""
     attention = block.attention
     if keys.shape[-1] == 1:  # one key: its softmax weight is exactly 1, the query is not needed
-        mixed = values[..., 0]
-    else:
-        x = block.norm(h) if block.pre_norm else h
-        q = attention.query(x).reshape(attention.heads, -1)
-        scores = jnp.einsum("hd,hdk->hk", q * (1.0 / math.sqrt(q.shape[-1])), keys)
-        mixed = jnp.einsum("hk,hdk->hd", jax.nn.softmax(scores, axis=-1), values)
+        return _residual(block, h, attention.out(values[..., 0].reshape(-1)))  # (D,), shared by every beam
+    x = block.norm(h) if block.pre_norm else h
+    q = attention.query(x).reshape(*x.shape[:-1], attention.heads, -1)
+    scores = jnp.einsum("...hd,hdk->...hk", q * (1.0 / math.sqrt(q.shape[-1])), keys)
+    mixed = jnp.einsum("...hk,hdk->...hd", jax.nn.softmax(scores, axis=-1), values)
     return _residual(block, h, attention.out(mixed.reshape(h.shape)))
 
 
@@ -84,49 +82,37 @@ def _features(decoder: Decoder, token, previous, goal, position):
         parts.append(velocity)
     if decoder.goal_offset_tokens:
         parts.append(goal - token)
-    return jnp.concatenate(parts), velocity
+    return jnp.concatenate(parts, axis=-1), velocity
 
 
-def _forward(decoder: Decoder, cache: DecoderCache, token, time):
-    """The keys and values (per layer (H, dh)) of ``token`` at position ``cache.length`` and
-    its prediction (mean, std (d,)); reads the cache only."""
+def _write(a, new, p):
+    """``a`` (..., S) with ``new`` (...) at position ``p``: one ``dynamic_update_slice`` of
+    every beam at once (a shared position; under vmap it would become a scatter)."""
+    return jax.lax.dynamic_update_slice(a, new[..., None], (0,) * (a.ndim - 1) + (p,))
+
+
+def _advance(decoder: Decoder, cache: DecoderCache, token, time):
+    """Write ``token`` (..., d) at position ``cache.length``; return the cache and its
+    prediction (mean, std (..., d)). Each layer writes its new key and value into the cache
+    before reading it: reading the carried cache first and writing it after made XLA copy
+    every cache array twice per step (measured: the copies were most of a beam-25 step)."""
     p = cache.length
     features, velocity = _features(decoder, token, cache.previous, cache.goal, p)
-    h = decoder.embed(features[None], time[None])[0]
-    visible = jnp.arange(cache.keys[0].shape[-1]) < p  # the positions written before
-    new_keys, new_values = [], []
+    h = decoder.embed(features, time)
+    keys, values = list(cache.keys), list(cache.values)
     for i, layer in enumerate(decoder.layers):
         block = layer.self_attention
         x = block.norm(h) if block.pre_norm else h
-        k, v = block.attention.project_kv(x[None])  # (1, H, dh) each
-        new_keys.append(k[0])
-        new_values.append(v[0])
-        h = _self_attention(block, h, x, cache.keys[i], cache.values[i], visible, k[0], v[0])
+        kv = block.attention.key_value(x).reshape(*x.shape[:-1], 2, block.attention.heads, -1)
+        keys[i], values[i] = _write(keys[i], kv[..., 0, :, :], p), _write(values[i], kv[..., 1, :, :], p)
+        h = _self_attention(block, h, x, keys[i], values[i], p)
         h = _cross_attention(layer.cross_attention, h, cache.context_keys[i], cache.context_values[i])
         h = layer.mlp(h)
     if decoder.final_norm is not None:
         h = decoder.final_norm(h)
     delta, std = decoder.head(h)
-    return tuple(new_keys), tuple(new_values), token + velocity + delta, std
-
-
-def _write(cache: DecoderCache, new_keys, new_values, token) -> DecoderCache:
-    """``cache`` with ``token`` and its keys/values at position ``cache.length``: one
-    ``dynamic_update_slice`` per array, unbatched even for beams (under ``vmap`` it would
-    become a scatter, which XLA's CPU backend runs as a select over the whole array)."""
-    p = cache.length
-
-    def write(a, new):
-        return jax.lax.dynamic_update_slice(a, new[..., None], (0,) * (a.ndim - 1) + (p,))
-
-    keys, values = tuple(map(write, cache.keys, new_keys)), tuple(map(write, cache.values, new_values))
-    return cache._replace(keys=keys, values=values, length=p + 1, previous=token)
-
-
-def _advance(decoder: Decoder, cache: DecoderCache, token, time):
-    """Write ``token`` at position ``cache.length``; return the cache and its prediction."""
-    new_keys, new_values, mean, std = _forward(decoder, cache, token, time)
-    return _write(cache, new_keys, new_values, token), mean, std
+    cache = cache._replace(keys=tuple(keys), values=tuple(values), length=p + 1, previous=token)
+    return cache, token + velocity + delta, std
 
 
 def init_cache(
@@ -167,20 +153,29 @@ def decode_step(
 # Beams share the latent, goal, horizon and position: only the self-attention history (beam
 # axis leading) and the last token are per beam. A beam step then writes each layer's keys and
 # values with one dynamic_update_slice of all beams (a shared position, not a scatter), and the
-# parent gather copies only those arrays, contiguous slices of one beam each.
-BEAM_AXES = DecoderCache(keys=0, values=0, context_keys=None, context_values=None, length=None, previous=0,
-                         goal=None, horizon=None)  # fmt: skip
+# parent gather copies only those arrays, contiguous slices of one beam each. One beam keeps the
+# unbatched cache: with a beam axis of size 1, XLA duplicated each cache write and copied the
+# cache several times per step (measured: generate with beam 1 took 6.1 instead of 3.2 ms).
 
 
 def tile_beams(cache: DecoderCache, beams: int) -> DecoderCache:
-    """``beams`` copies of one cache: keys/values (beams, H, dh, S) per layer, previous (beams, d)."""
+    """``beams`` copies of one cache: keys/values (beams, H, dh, S) per layer, previous (beams, d);
+    for one beam, the cache itself (no beam axis)."""
+    if beams == 1:
+        return cache
     tile = lambda a: jnp.broadcast_to(a, (beams, *a.shape))  # noqa: E731
     return cache._replace(keys=jax.tree.map(tile, cache.keys), values=jax.tree.map(tile, cache.values),
                           previous=tile(cache.previous))  # fmt: skip
 
 
+def _single(cache: DecoderCache) -> bool:
+    return cache.previous.ndim == 1  # a cache of one beam has no beam axis
+
+
 def select_beams(cache: DecoderCache, parent: Int[Array, " B"]) -> DecoderCache:
     """The beams' caches continued from beams ``parent`` (one gather per per-beam array)."""
+    if _single(cache):
+        return cache  # one beam: its parent is itself
     select = lambda a: a[parent]  # noqa: E731
     keys, values = jax.tree.map(select, cache.keys), jax.tree.map(select, cache.values)
     return cache._replace(keys=keys, values=values, previous=select(cache.previous))
@@ -190,9 +185,10 @@ def decode_beams(
     decoder: Decoder, cache: DecoderCache, tokens: Float[Array, "B d"]
 ) -> tuple[DecoderCache, Float[Array, "B d"], Float[Array, "B d"]]:
     """:func:`decode_step` of every beam of a :func:`tile_beams` cache at once."""
-    forward = jax.vmap(_forward, in_axes=(None, BEAM_AXES, 0, None))
-    new_keys, new_values, mean, std = forward(decoder, cache, tokens, cache.length - 1)
-    return _write(cache, new_keys, new_values, tokens), mean, std
+    if _single(cache):
+        cache, mean, std = decode_step(decoder, cache, tokens[0])
+        return cache, mean[None], std[None]
+    return _advance(decoder, cache, tokens, cache.length - 1)
 
 
 def mean_path(

@@ -1,0 +1,85 @@
+"""Where a beam-25 ``generate`` spends its time: the whole call against copies with one part removed.
+
+    python benchmarks/decode_breakdown.py --variant base            # CPU, one problem
+    python benchmarks/decode_breakdown.py --variant no-gather --batch 1024
+
+Variants (run each in its own process: the compiled program is cached per function): ``base``;
+``no-gather`` (the parents' caches are not gathered: every beam keeps its own); ``no-decode``
+(the decoder step is replaced by a constant-velocity guess, cache untouched); ``no-score``
+(candidates are drawn without truncation, via points or obstacle terms). The differences to
+``base`` bound each part's cost; the variants' trajectories are meaningless. Compact config,
+untrained weights (speed does not depend on them), beam 25 with 3 sphere obstacles, T = 64.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import guided_jax.decode.beam as beam
+from guided_jax.decode import Constraints, generate
+from guided_jax.model import init_model, named_config
+
+VARIANTS = ("base", "no-gather", "no-decode", "no-score")
+
+
+def _remove(variant: str) -> None:
+    if variant == "no-gather":
+        beam.select_beams = lambda cache, parent: cache
+    elif variant == "no-decode":
+        beam.decode_beams = lambda decoder, cache, tokens: (cache, tokens, jnp.full_like(tokens, 0.1))
+    elif variant == "no-score":
+
+        def draws_only(u, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics, **_):
+            cand = mean[:, None] + std[:, None] * (u - 0.5)
+            logp = -jnp.square(u - 0.5).sum(-1)
+            return cand, jnp.ones(u.shape[:2], bool), logp, score[:, None] + logp
+
+        beam.score_draws = draws_only
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--variant", default="base", choices=VARIANTS)
+    parser.add_argument("--width", type=int, default=32, help="embed_dim of the compact config")
+    parser.add_argument("--batch", type=int, default=0, help="vmap over this many goals (0: one problem)")
+    parser.add_argument("--repeat", type=int, default=10)
+    parser.add_argument("--sync-dispatch", action="store_true")
+    args = parser.parse_args()
+    if args.sync_dispatch:
+        jax.config.update("jax_cpu_enable_async_dispatch", False)
+    _remove(args.variant)
+    config = dataclasses.replace(named_config("compact", 3), embed_dim=args.width)
+    model = init_model(config, space="ee", robot="panda", key=jax.random.key(0))
+    start, goal = jnp.array([0.3, -0.2, 0.5]), jnp.array([0.5, 0.3, 0.4])
+    cons = Constraints.create(3, obstacle_centers=[[0.4, 0.0, 0.45], [0.45, 0.2, 0.4], [0.35, -0.1, 0.5]],
+                              obstacle_radii=0.05)  # fmt: skip
+
+    def one(key, goal):
+        return generate(model, start, goal, cons, key=key, beam_size=25).trajectory
+
+    if args.batch:
+        keys = jax.random.split(jax.random.key(3), args.batch)
+        goals = goal + 0.1 * jax.random.normal(jax.random.key(4), (args.batch, 3))
+        run = jax.jit(jax.vmap(one))
+        call = lambda: run(keys, goals)  # noqa: E731
+    else:
+        call = lambda: one(jax.random.key(2), goal)  # noqa: E731
+    jax.block_until_ready(call())
+    times = []
+    for _ in range(args.repeat):
+        started = time.perf_counter()
+        jax.block_until_ready(call())
+        times.append(time.perf_counter() - started)
+    ms = 1e3 * float(np.median(times))
+    rate = f", {args.batch / ms * 1e3:,.0f} trajectories/s" if args.batch else ""
+    print(f"{args.variant:10s} width {args.width} batch {args.batch or 1}: {ms:.3f} ms{rate} ({jax.devices()[0]})")
+
+
+if __name__ == "__main__":
+    main()
