@@ -35,7 +35,7 @@ import numpy as np
 import optax
 from reference_model import count_parameters, from_cvae  # benchmarks/ is on sys.path when run as a script
 
-from guided_jax.model import CVAE, named_config
+from guided_jax.model import CVAE, attention, named_config
 from guided_jax.train.losses import elbo_terms
 
 WARMUP = 3
@@ -72,10 +72,16 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20, help=f"timed steps, after {WARMUP} warm-up steps")
     parser.add_argument("--dtype", default="float32", choices=["float32"])
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--causal-block", type=int, default=None,
+                        help="queries per block of our causal attention (default: attention.CAUSAL_BLOCK)")  # fmt: skip
     parser.add_argument("--json", default="benchmarks/out/train.json")
     args = parser.parse_args()
     if args.steps < 1 or args.batch < 1:
         parser.error("--steps and --batch must be positive")
+    if args.causal_block is not None:
+        if args.causal_block < 1:
+            parser.error("--causal-block must be positive")
+        attention.CAUSAL_BLOCK = args.causal_block  # read when the step is traced
 
     config = named_config(args.config, args.data_dim)
     if not 3 <= args.horizon <= config.max_horizon:

@@ -18,7 +18,7 @@ from guided_jax.model import (
     save_model,
     tiny_config,
 )
-from guided_jax.model.attention import attend, reference_attention
+from guided_jax.model.attention import CAUSAL_BLOCK, attend, causal_attend, reference_attention
 
 
 @pytest.fixture(scope="module")
@@ -34,6 +34,39 @@ def test_fused_attention_matches_reference(heads, dh, n, s):
     mask = jax.random.bernoulli(km, 0.7, (n, s)).at[:, 0].set(True)  # every query sees something
     for m in (None, mask):
         np.testing.assert_allclose(attend(q, k, v, m), reference_attention(q, k, v, m), rtol=1e-5, atol=1e-6)
+
+
+def _attention_gradients(fn, q, k, v, w):
+    return jax.grad(lambda q, k, v: (fn(q, k, v) * w).sum(), argnums=(0, 1, 2))(q, k, v)
+
+
+@pytest.mark.parametrize("heads,dh,n,s", [(8, 2, 7, 7), (2, 8, 5, 3)])
+def test_attention_backward_matches_autodiff_of_reference(heads, dh, n, s):
+    """attend's hand-written backward equals autodiff through the plain per-head reference."""
+    kq, kk, kv, km, kw = jax.random.split(jax.random.key(heads + n), 5)
+    q = jax.random.normal(kq, (n, heads, dh))
+    k, v = jax.random.normal(kk, (s, heads, dh)), jax.random.normal(kv, (s, heads, dh))
+    w = jax.random.normal(kw, (n, heads, dh))
+    mask = jax.random.bernoulli(km, 0.7, (n, s)).at[:, 0].set(True)
+    for m in (None, mask):
+        ours = _attention_gradients(lambda q, k, v: attend(q, k, v, m), q, k, v, w)
+        reference = _attention_gradients(lambda q, k, v: reference_attention(q, k, v, m), q, k, v, w)
+        for a, b in zip(ours, reference, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("n", [1, CAUSAL_BLOCK - 3, CAUSAL_BLOCK, 2 * CAUSAL_BLOCK + 5])
+def test_blocked_causal_attention_equals_masked_attention(n):
+    """causal_attend (query blocks, keys up to each block's end) equals attend with the causal
+    mask, values and gradients, also when n is not a multiple of the block."""
+    kq, kk, kv, kw = jax.random.split(jax.random.key(n), 4)
+    q, k, v, w = (jax.random.normal(key, (n, 8, 2)) for key in (kq, kk, kv, kw))
+    causal = jnp.tril(jnp.ones((n, n), dtype=bool))
+    np.testing.assert_allclose(causal_attend(q, k, v), attend(q, k, v, causal), rtol=1e-5, atol=1e-6)
+    ours = _attention_gradients(causal_attend, q, k, v, w)
+    masked = _attention_gradients(lambda q, k, v: attend(q, k, v, causal), q, k, v, w)
+    for a, b in zip(ours, masked, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
 def test_shapes_of_every_part(model):

@@ -54,15 +54,60 @@ def attend(
 ) -> Float[Array, "n H dh"]:
     """Softmax attention of every head at once; ``mask[i, j]`` allows query i to see key j.
 
-    The softmax is normalised after mixing the values: dividing the (n, H, dh) output instead
-    of the (H, n, s) weights saves one pass over the largest tensor (heads are tiny here).
+    Differentiated by a hand-written backward pass (``_attend_backward``) that reuses the
+    softmax weights kept from the forward pass: autodiff of the same forward made several more
+    passes over the (H, n, s) tensors, which are the whole cost for small heads (measured on
+    the 2-core CPU, B 256, T 63, 8 heads x 2, forward + backward: 47.8 against 83.3 ms).
     """
-    scores = jnp.einsum("nhd,shd->hns", q * (1.0 / math.sqrt(q.shape[-1])), k)
+    return _attend(q, k, v, mask)
+
+
+def _attend_forward(q, k, v, mask):
+    scale = 1.0 / math.sqrt(q.shape[-1])
+    scores = jnp.einsum("nhd,shd->hns", q * scale, k)
     if mask is not None:
         scores = jnp.where(mask[None], scores, NEG_INF)
-    weights = jnp.exp(scores - jax.lax.stop_gradient(scores.max(axis=-1, keepdims=True)))
-    total = jnp.swapaxes(weights.sum(axis=-1), 0, 1)[..., None]  # (n, H, 1)
-    return jnp.einsum("hns,shd->nhd", weights, v) / total
+    weights = jnp.exp(scores - scores.max(axis=-1, keepdims=True))
+    weights = weights / weights.sum(axis=-1, keepdims=True)  # (H, n, s); masked entries exactly 0
+    out = jnp.einsum("hns,shd->nhd", weights, v)
+    return out, (q, k, v, out, weights)
+
+
+def _attend_backward(residuals, d_out):
+    """Cotangents of q, k, v from the kept softmax ``weights`` W: dV = W^T dO, dW = dO V^T,
+    dS = W (dW - rowsum(dO * O)), dQ = dS K / sqrt(dh), dK = dS^T Q / sqrt(dh)."""
+    q, k, v, out, weights = residuals
+    scale = 1.0 / math.sqrt(q.shape[-1])
+    d_v = jnp.einsum("hns,nhd->shd", weights, d_out)
+    d_weights = jnp.einsum("nhd,shd->hns", d_out, v)
+    row = jnp.einsum("nhd,nhd->hn", d_out, out)[..., None]
+    d_scores = weights * (d_weights - row) * scale
+    d_q = jnp.einsum("hns,shd->nhd", d_scores, k)
+    d_k = jnp.einsum("hns,nhd->shd", d_scores, q)
+    return d_q, d_k, d_v, None
+
+
+_attend = jax.custom_vjp(lambda q, k, v, mask: _attend_forward(q, k, v, mask)[0])
+_attend.defvjp(_attend_forward, _attend_backward)
+
+
+CAUSAL_BLOCK = 16  # queries per block of causal_attend (measured: 16 and 8 alike, 32 slower)
+
+
+def causal_attend(
+    q: Float[Array, "n H dh"], k: Float[Array, "n H dh"], v: Float[Array, "n H dh"]
+) -> Float[Array, "n H dh"]:
+    """:func:`attend` with the causal mask (query i sees keys 0 .. i), by blocks of
+    ``CAUSAL_BLOCK`` queries, each attending only to the keys up to its last query: the (H, n, n)
+    tensors' blocks above the diagonal are never formed (measured on the 2-core CPU, B 256, T 63,
+    8 heads x 2, forward + backward: 31 against 63 ms for the masked full product)."""
+    n = q.shape[0]
+    blocks = []
+    for lo in range(0, n, CAUSAL_BLOCK):
+        hi = min(lo + CAUSAL_BLOCK, n)
+        mask = jnp.arange(lo, hi)[:, None] >= jnp.arange(hi)[None, :]
+        blocks.append(attend(q[lo:hi], k[:hi], v[:hi], mask))
+    return jnp.concatenate(blocks)
 
 
 def reference_attention(q, k, v, mask):
@@ -96,11 +141,18 @@ class MultiHeadAttention(eqx.Module):
         return kv[:, 0], kv[:, 1]
 
     def __call__(
-        self, x: Float[Array, "n D"], context: Float[Array, "s C"] | None = None, mask: Bool[Array, "n s"] | None = None
+        self,
+        x: Float[Array, "n D"],
+        context: Float[Array, "s C"] | None = None,
+        mask: Bool[Array, "n s"] | None = None,
+        *,
+        causal: bool = False,
     ) -> Float[Array, "n D"]:
+        """``causal=True`` (self-attention only): query i sees positions 0 .. i (``mask`` unused)."""
         q = self.query(x).reshape(x.shape[0], self.heads, -1)
         k, v = self.project_kv(x if context is None else context)
-        return self.out(attend(q, k, v, mask).reshape(x.shape))
+        mixed = causal_attend(q, k, v) if causal else attend(q, k, v, mask)
+        return self.out(mixed.reshape(x.shape))
 
 
 class ResidualAttention(eqx.Module):
@@ -121,11 +173,11 @@ class ResidualAttention(eqx.Module):
         self.norm = LayerNorm(dim)
         self.pre_norm = pre_norm
 
-    def __call__(self, h, context=None, mask=None):
+    def __call__(self, h, context=None, mask=None, *, causal: bool = False):
         if self.pre_norm:
             x = self.norm(h)
-            return h + self.attention(x, x if context is None else context, mask)
-        return self.norm(h + self.attention(h, context, mask))
+            return h + self.attention(x, x if context is None else context, mask, causal=causal)
+        return self.norm(h + self.attention(h, context, mask, causal=causal))
 
 
 class ResidualMLP(eqx.Module):

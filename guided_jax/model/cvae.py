@@ -109,8 +109,8 @@ class DecoderLayer(eqx.Module):
         self.cross_attention = ResidualAttention(D, config.decoder_heads, pre_norm=pre, key=k2)
         self.mlp = ResidualMLP(D, config.mlp_ratio * D, pre_norm=pre, key=k3)
 
-    def __call__(self, h, z_context, causal_mask):
-        return self.mlp(self.cross_attention(self.self_attention(h, None, causal_mask), z_context))
+    def __call__(self, h, z_context):
+        return self.mlp(self.cross_attention(self.self_attention(h, causal=True), z_context))
 
 
 class Decoder(eqx.Module):
@@ -140,7 +140,6 @@ class Decoder(eqx.Module):
         self, tokens: Float[Array, "n d"], times: Int[Array, " n"], z: Float[Array, "K m"]
     ) -> tuple[Float[Array, "n d"], Float[Array, "n d"]]:
         """Predictive mean and std of the sample after each token (full recomputation)."""
-        n = tokens.shape[0]
         features, velocity = [tokens], 0.0
         if self.velocity_tokens:
             # token p >= 2 also carries x_p - x_{p-1}; the goal (p = 0) and x_1 (p = 1) carry 0
@@ -150,9 +149,8 @@ class Decoder(eqx.Module):
             features.append(tokens[:1] - tokens)  # x_T - x_p: what is left to go (0 for the goal)
         h = self.embed(jnp.concatenate(features, axis=-1), times)
         context = self.latent_in(z)
-        causal = jnp.tril(jnp.ones((n, n), dtype=bool))
         for layer in self.layers:
-            h = layer(h, context, causal)
+            h = layer(h, context)
         delta, std = self.head(h if self.final_norm is None else self.final_norm(h))
         return tokens + velocity + delta, std  # with velocity tokens: constant-velocity residual
 
