@@ -90,3 +90,16 @@ def test_beam_steps_equal_single_steps_of_each_beam(num_latents):
     assert one.keys[0].shape == cache.keys[0].shape  # no beam axis for a single beam
     one, mean, _ = decode_beams(decoder, select_beams(one, jnp.array([0])), tokens[0, :1])
     np.testing.assert_allclose(mean[0], decode_step(decoder, cache, tokens[0, 0])[1], rtol=1e-6, atol=1e-6)
+
+
+def test_input_major_decoder_computes_the_same_function():
+    from guided_jax.model.attention import Dense, InputMajorDense, input_major
+
+    decoder = init_model(tiny_config(3), space="ee", robot="panda", key=jax.random.key(10)).cvae.decoder
+    prepared = input_major(decoder)
+    leaves = jax.tree.leaves(prepared, is_leaf=lambda m: isinstance(m, (Dense, InputMajorDense)))
+    assert not any(isinstance(m, Dense) for m in leaves) and any(isinstance(m, InputMajorDense) for m in leaves)
+    tokens, z = jax.random.normal(jax.random.key(11), (9, 3)), jax.random.normal(jax.random.key(12), (2, 4))
+    times = jnp.arange(9)
+    for a, b in zip(prepared(tokens, times, z), decoder(tokens, times, z), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)

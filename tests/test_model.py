@@ -49,8 +49,8 @@ def test_attention_backward_matches_autodiff_of_reference(heads, dh, n, s):
     w = jax.random.normal(kw, (n, heads, dh))
     mask = jax.random.bernoulli(km, 0.7, (n, s)).at[:, 0].set(True)
     for m in (None, mask):
-        ours = _attention_gradients(lambda q, k, v: attend(q, k, v, m), q, k, v, w)
-        reference = _attention_gradients(lambda q, k, v: reference_attention(q, k, v, m), q, k, v, w)
+        ours = _attention_gradients(lambda q, k, v, m=m: attend(q, k, v, m), q, k, v, w)
+        reference = _attention_gradients(lambda q, k, v, m=m: reference_attention(q, k, v, m), q, k, v, w)
         for a, b in zip(ours, reference, strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 

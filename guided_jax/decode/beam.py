@@ -23,6 +23,7 @@ from guided_jax.decode.cache import decode_beams, init_cache, select_beams, tile
 from guided_jax.decode.constraints import Constraints
 from guided_jax.decode.generate import GenerateResult, _end_effector, _guided, _guided_draw, _normalised, _satisfaction
 from guided_jax.decode.truncated import uniform
+from guided_jax.model.attention import input_major
 from guided_jax.model.trained import TrajectoryModel
 from guided_jax.train.losses import gaussian_nll
 
@@ -113,7 +114,7 @@ def beam_generate(
     model: TrajectoryModel, start, goal, cons: Constraints, key, z, temperature, kinematics, horizon: int, beams: int
 ) -> GenerateResult:
     """Beam search from ``start`` to ``goal`` (physical) with latent ``z``; returns the best beam."""
-    norm, decoder, S = model.normalizer, model.cvae.decoder, beams
+    norm, decoder, S = model.normalizer, input_major(model.cvae.decoder), beams
     s, g = norm.encode(start), norm.encode(goal)
     ncons = _normalised(cons, norm.mean, norm.scale)
     cache, mean, std = init_cache(decoder, z, s, g, horizon, horizon)

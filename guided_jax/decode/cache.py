@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from guided_jax.model.attention import NEG_INF, ResidualAttention
+from guided_jax.model.attention import NEG_INF, ResidualAttention, input_major
 from guided_jax.model.cvae import Decoder
 
 
@@ -196,6 +196,7 @@ def mean_path(
 ) -> Float[Array, "T d"]:
     """Greedy (predictive-mean) trajectory ``[x_1, ..., x_T]`` by KV-cached steps in ``lax.scan``
     (normalised units; ``horizon`` static). Equals ``train.evaluate.greedy_decode``."""
+    decoder = input_major(decoder)
     cache, mean, _ = init_cache(decoder, z, start, goal, horizon, horizon)
 
     def step(carry, _):

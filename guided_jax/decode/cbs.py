@@ -66,6 +66,7 @@ from guided_jax.decode.beam import NEG, score_candidates
 from guided_jax.decode.cache import decode_beams, init_cache, select_beams, tile_beams
 from guided_jax.decode.constraints import Constraints
 from guided_jax.decode.generate import GenerateResult, _normalised, _satisfaction, _via_reached
+from guided_jax.model.attention import input_major
 from guided_jax.model.trained import TrajectoryModel
 
 
@@ -89,7 +90,7 @@ def cbs_generate(
 ) -> GenerateResult:
     """Constrained beam search from ``start`` to ``goal`` (physical) with latent ``z``; the
     best beam of the highest bank. Same arguments and result as ``beam.beam_generate``."""
-    norm, decoder, S = model.normalizer, model.cvae.decoder, beams
+    norm, decoder, S = model.normalizer, input_major(model.cvae.decoder), beams
     R = S + 1  # candidates per beam: the controlled one, then S from the decoder alone
     V = cons.via.time.shape[0]
     banks = 2 * V + 1

@@ -23,6 +23,7 @@ from jaxtyping import Array, Bool, Float, PRNGKeyArray
 from guided_jax.decode.cache import decode_step, init_cache
 from guided_jax.decode.constraints import Box, Constraints, as_constraints, nearest_on_segment
 from guided_jax.decode.truncated import truncated_from_uniform, uniform
+from guided_jax.model.attention import input_major
 from guided_jax.model.trained import TrajectoryModel
 from guided_jax.train.losses import gaussian_nll
 
@@ -205,7 +206,8 @@ def plain_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, 
     norm, cvae = model.normalizer, model.cvae
     s, g = norm.encode(start), norm.encode(goal)
     ncons = _normalised(cons, norm.mean, norm.scale)
-    cache, mean, std = init_cache(cvae.decoder, z, s, g, horizon, horizon)
+    decoder = input_major(cvae.decoder)
+    cache, mean, std = init_cache(decoder, z, s, g, horizon, horizon)
 
     def step(carry, inputs):
         cache, mean, std, x_t, x_prev = carry
@@ -213,7 +215,7 @@ def plain_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, 
         guided = _guided(mean, std, x_t, x_prev, j, ncons, norm.scale, temperature, g, horizon)
         x, feasible = _guided_draw(u, guided), guided.feasible
         logp = -gaussian_nll(x, mean, std).sum()
-        cache, next_mean, next_std = decode_step(cvae.decoder, cache, x)
+        cache, next_mean, next_std = decode_step(decoder, cache, x)
         return (cache, next_mean, next_std, x, x_t), (x, logp, feasible)
 
     steps = jnp.arange(1, horizon - 1)

@@ -33,6 +33,26 @@ class Dense(eqx.Module):
         return x @ self.weight.T + self.bias
 
 
+class InputMajorDense(eqx.Module):
+    """:class:`Dense` with its weight stored (inp, out), so that ``x @ weight`` needs no transpose."""
+
+    weight: Float[Array, "inp out"]
+    bias: Float[Array, " out"]
+
+    def __call__(self, x: Float[Array, "... inp"]) -> Float[Array, "... out"]:
+        return x @ self.weight + self.bias
+
+
+def input_major(tree):
+    """``tree`` with every :class:`Dense` replaced by its :class:`InputMajorDense` (same function).
+
+    For loops: inside a ``lax.scan`` body XLA's CPU backend transposed every weight of ``x @ W.T``
+    on every iteration (measured: 23 weight transposes per decoding step); transposing once
+    before the loop removes them."""
+    is_dense = lambda m: isinstance(m, Dense)  # noqa: E731
+    return jax.tree.map(lambda m: InputMajorDense(m.weight.T, m.bias) if is_dense(m) else m, tree, is_leaf=is_dense)
+
+
 class LayerNorm(eqx.Module):
     """LayerNorm over the last axis with learned scale and offset."""
 
