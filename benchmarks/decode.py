@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from guided_jax.decode import Constraints, StreamStepper, generate, mean_path, stream_init, stream_step
-from guided_jax.model import init_model, named_config
+from guided_jax.model import attention, init_model, named_config
 from guided_jax.model.config import CONFIGS
 from guided_jax.train.evaluate import greedy_decode
 
@@ -105,8 +105,18 @@ def main() -> None:
     z = jnp.zeros((model.config.num_latents, model.config.latent_dim))
     s, g = model.normalizer.encode(start), model.normalizer.encode(goal)
     cached = jax.jit(lambda: mean_path(model.cvae.decoder, z, s, g, H))
-    naive = jax.jit(lambda: greedy_decode(model.cvae, s, g, z, H))
-    t_cached, t_naive = _median_ms(cached, args.repeat), _median_ms(naive, max(args.repeat // 4, 3))
+    t_cached = _median_ms(cached, args.repeat)
+    # the naive decoder at its fastest for one trajectory: plain masked attention (one block),
+    # and the blocked causal attention that training uses; the faster of the two counts
+    t_naive_by_block = {}
+    for block in (H, attention.CPU_CAUSAL_BLOCK):
+        default, attention.CAUSAL_BLOCK = attention.CAUSAL_BLOCK, block  # read when traced
+        naive = jax.jit(lambda: greedy_decode(model.cvae, s, g, z, H))
+        t_naive_by_block[block] = _median_ms(naive, max(args.repeat // 4, 3))
+        attention.CAUSAL_BLOCK = default
+    by_block = ", ".join(f"{b}: {t:.3f}" for b, t in t_naive_by_block.items())
+    print(f"naive full recompute, ms by causal block: {by_block}")
+    t_naive = min(t_naive_by_block.values())
     record("mean path T=64, KV cache", t_cached)
     record("mean path T=64, naive full recompute", t_naive, speedup=t_naive / t_cached)
     print(f"KV cache speed-up over recomputation: {t_naive / t_cached:.1f}x")

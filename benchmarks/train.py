@@ -72,8 +72,14 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20, help=f"timed steps, after {WARMUP} warm-up steps")
     parser.add_argument("--dtype", default="float32", choices=["float32"])
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--causal-block", type=int, default=None,
-                        help="queries per block of our causal attention (default: attention.CAUSAL_BLOCK)")  # fmt: skip
+    parser.add_argument(
+        "--causal-block",
+        type=int,
+        default=None,
+        help="queries per block of our causal attention (default: by backend; 64: one block)",
+    )
+    parser.add_argument("--manual-backward", choices=["auto", "on", "off"], default="auto",
+                        help="our attention's hand-written backward (auto: on CPU only)")  # fmt: skip
     parser.add_argument("--json", default="benchmarks/out/train.json")
     args = parser.parse_args()
     if args.steps < 1 or args.batch < 1:
@@ -82,6 +88,7 @@ def main() -> None:
         if args.causal_block < 1:
             parser.error("--causal-block must be positive")
         attention.CAUSAL_BLOCK = args.causal_block  # read when the step is traced
+    attention.MANUAL_BACKWARD = {"auto": None, "on": True, "off": False}[args.manual_backward]
 
     config = named_config(args.config, args.data_dim)
     if not 3 <= args.horizon <= config.max_horizon:

@@ -12,13 +12,14 @@ from guided_jax.model import (
     ModelConfig,
     ModelFormatError,
     Normalizer,
+    attention,
     init_model,
     load_model,
     paper_config,
     save_model,
     tiny_config,
 )
-from guided_jax.model.attention import CAUSAL_BLOCK, attend, causal_attend, reference_attention
+from guided_jax.model.attention import CPU_CAUSAL_BLOCK, attend, causal_attend, reference_attention
 
 
 @pytest.fixture(scope="module")
@@ -40,9 +41,12 @@ def _attention_gradients(fn, q, k, v, w):
     return jax.grad(lambda q, k, v: (fn(q, k, v) * w).sum(), argnums=(0, 1, 2))(q, k, v)
 
 
+@pytest.mark.parametrize("manual", [True, False])
 @pytest.mark.parametrize("heads,dh,n,s", [(8, 2, 7, 7), (2, 8, 5, 3)])
-def test_attention_backward_matches_autodiff_of_reference(heads, dh, n, s):
-    """attend's hand-written backward equals autodiff through the plain per-head reference."""
+def test_attention_backward_matches_autodiff_of_reference(heads, dh, n, s, manual, monkeypatch):
+    """attend's gradients (hand-written backward, or autodiff of the plain forward) equal
+    autodiff through the per-head reference."""
+    monkeypatch.setattr(attention, "MANUAL_BACKWARD", manual)
     kq, kk, kv, km, kw = jax.random.split(jax.random.key(heads + n), 5)
     q = jax.random.normal(kq, (n, heads, dh))
     k, v = jax.random.normal(kk, (s, heads, dh)), jax.random.normal(kv, (s, heads, dh))
@@ -55,10 +59,11 @@ def test_attention_backward_matches_autodiff_of_reference(heads, dh, n, s):
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
-@pytest.mark.parametrize("n", [1, CAUSAL_BLOCK - 3, CAUSAL_BLOCK, 2 * CAUSAL_BLOCK + 5])
-def test_blocked_causal_attention_equals_masked_attention(n):
+@pytest.mark.parametrize("n", [1, CPU_CAUSAL_BLOCK - 3, CPU_CAUSAL_BLOCK, 2 * CPU_CAUSAL_BLOCK + 5])
+def test_blocked_causal_attention_equals_masked_attention(n, monkeypatch):
     """causal_attend (query blocks, keys up to each block's end) equals attend with the causal
     mask, values and gradients, also when n is not a multiple of the block."""
+    monkeypatch.setattr(attention, "CAUSAL_BLOCK", CPU_CAUSAL_BLOCK)
     kq, kk, kv, kw = jax.random.split(jax.random.key(n), 4)
     q, k, v, w = (jax.random.normal(key, (n, 8, 2)) for key in (kq, kk, kv, kw))
     causal = jnp.tril(jnp.ones((n, n), dtype=bool))

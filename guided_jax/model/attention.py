@@ -69,17 +69,42 @@ class LayerNorm(eqx.Module):
         return (x - mean) * jax.lax.rsqrt(var + self.eps) * self.scale + self.offset
 
 
+# How attention runs, chosen when a function is traced. On CPU (memory-bound: the (H, n, s)
+# tensors are the whole cost for small heads) a hand-written backward and causal blocks pay;
+# on a GPU the blocked, hand-differentiated form trained the paper config at 16.7 against 26
+# steps/s (H200, session 5), so there it stays the plain masked product under autodiff.
+# None: by backend; True/False: forced (benchmarks, tests).
+MANUAL_BACKWARD: bool | None = None
+CAUSAL_BLOCK: int | None = None  # queries per block of causal_attend; None: 16 on CPU, unblocked elsewhere
+CPU_CAUSAL_BLOCK = 16  # measured on CPU: 16 and 8 alike, 32 slower
+
+
+def _on_cpu() -> bool:
+    return jax.default_backend() == "cpu"
+
+
 def attend(
     q: Float[Array, "n H dh"], k: Float[Array, "s H dh"], v: Float[Array, "s H dh"], mask: Bool[Array, "n s"] | None
 ) -> Float[Array, "n H dh"]:
     """Softmax attention of every head at once; ``mask[i, j]`` allows query i to see key j.
 
-    Differentiated by a hand-written backward pass (``_attend_backward``) that reuses the
-    softmax weights kept from the forward pass: autodiff of the same forward made several more
-    passes over the (H, n, s) tensors, which are the whole cost for small heads (measured on
-    the 2-core CPU, B 256, T 63, 8 heads x 2, forward + backward: 47.8 against 83.3 ms).
+    On CPU differentiated by a hand-written backward pass (``_attend_backward``) that reuses the
+    softmax weights kept from the forward pass: autodiff of the plain forward made several more
+    passes over the (H, n, s) tensors (measured on the 2-core CPU, B 256, T 63, 8 heads x 2,
+    forward + backward: 57.7-60.1 against 83.3 ms). Elsewhere (``MANUAL_BACKWARD``) the plain
+    forward, which normalises after mixing the values (one pass fewer over the weights).
     """
-    return _attend(q, k, v, mask)
+    manual = _on_cpu() if MANUAL_BACKWARD is None else MANUAL_BACKWARD
+    return _attend(q, k, v, mask) if manual else _attend_plain(q, k, v, mask)
+
+
+def _attend_plain(q, k, v, mask):
+    scores = jnp.einsum("nhd,shd->hns", q * (1.0 / math.sqrt(q.shape[-1])), k)
+    if mask is not None:
+        scores = jnp.where(mask[None], scores, NEG_INF)
+    weights = jnp.exp(scores - jax.lax.stop_gradient(scores.max(axis=-1, keepdims=True)))
+    total = jnp.swapaxes(weights.sum(axis=-1), 0, 1)[..., None]  # (n, H, 1)
+    return jnp.einsum("hns,shd->nhd", weights, v) / total
 
 
 def _attend_forward(q, k, v, mask):
@@ -111,20 +136,18 @@ _attend = jax.custom_vjp(lambda q, k, v, mask: _attend_forward(q, k, v, mask)[0]
 _attend.defvjp(_attend_forward, _attend_backward)
 
 
-CAUSAL_BLOCK = 16  # queries per block of causal_attend (measured: 16 and 8 alike, 32 slower)
-
-
 def causal_attend(
     q: Float[Array, "n H dh"], k: Float[Array, "n H dh"], v: Float[Array, "n H dh"]
 ) -> Float[Array, "n H dh"]:
-    """:func:`attend` with the causal mask (query i sees keys 0 .. i), by blocks of
-    ``CAUSAL_BLOCK`` queries, each attending only to the keys up to its last query: the (H, n, n)
-    tensors' blocks above the diagonal are never formed (measured on the 2-core CPU, B 256, T 63,
-    8 heads x 2, forward + backward: 31 against 63 ms for the masked full product)."""
+    """:func:`attend` with the causal mask (query i sees keys 0 .. i). On CPU by blocks of
+    ``CPU_CAUSAL_BLOCK`` queries, each attending only to the keys up to its last query: the
+    (H, n, n) tensors' blocks above the diagonal are never formed (measured on the 2-core CPU,
+    B 256, T 63, 8 heads x 2, forward + backward: 31 against 58 ms for the masked product)."""
     n = q.shape[0]
+    block = CAUSAL_BLOCK or (CPU_CAUSAL_BLOCK if _on_cpu() else n)
     blocks = []
-    for lo in range(0, n, CAUSAL_BLOCK):
-        hi = min(lo + CAUSAL_BLOCK, n)
+    for lo in range(0, n, block):
+        hi = min(lo + block, n)
         mask = jnp.arange(lo, hi)[:, None] >= jnp.arange(hi)[None, :]
         blocks.append(attend(q[lo:hi], k[:hi], v[:hi], mask))
     return jnp.concatenate(blocks)
