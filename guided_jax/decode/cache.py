@@ -95,7 +95,7 @@ def _advance(decoder: Decoder, cache: DecoderCache, token, time):
     """Write ``token`` (..., d) at position ``cache.length``; return the cache and its
     prediction (mean, std (..., d)). Each layer writes its new key and value into the cache
     before reading it: reading the carried cache first and writing it after made XLA copy
-    every cache array twice per step (measured: the copies were most of a beam-25 step)."""
+    every cache array twice per step (measured: half the decoder's time at 25 beams)."""
     p = cache.length
     features, velocity = _features(decoder, token, cache.previous, cache.goal, p)
     h = decoder.embed(features, time)
