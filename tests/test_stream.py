@@ -84,3 +84,14 @@ def test_stream_step_under_jit_and_the_stepper_equal_plain_stream_step(model):
     np.testing.assert_allclose(traced, stream_step(m, state, cons)[1], rtol=1e-6, atol=1e-7)
     with pytest.raises(ValueError, match="velocity|VelocityBounds"):  # checked on a new Constraints value
         step(state, [gj.VelocityBounds(0.1, -0.1)])
+
+
+def test_steps_past_the_end_return_the_goal_and_keep_the_state(model):
+    m, data = model
+    start, goal = jnp.asarray(data.ee[4, 0]), jnp.asarray(data.ee[4, -1])
+    _, state = _stream(m, start, goal, None, jax.random.key(5), beams=2)
+    for _ in range(2):
+        after, setpoint = stream_step(m, state, None)
+        np.testing.assert_allclose(setpoint, goal, rtol=1e-6, atol=1e-6)
+        assert all(bool(jnp.all(a == b)) for a, b in zip(jax.tree.leaves(after), jax.tree.leaves(state), strict=True))
+        state = after

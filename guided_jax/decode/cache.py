@@ -10,7 +10,7 @@ than positions before heads, whose small per-head products XLA transposes first)
 per layer rather than one stack keeps each layer's slice and each beam's gather contiguous
 (a stack made XLA copy slices and transpose the beam gather: measured slower). The
 cross-attention keys and values onto z are computed once; with one latent (K = 1) its softmax
-weight is exactly 1 and the query is skipped.
+weight is exactly 1, so each layer's cross-attention output is computed once too.
 :func:`decode_step` then costs one token's worth of work per layer, and its output equals
 the decoder's full recomputation (``Decoder.__call__``) on the same prefix (tested).
 
@@ -39,6 +39,9 @@ class DecoderCache(NamedTuple):
     values: tuple[Float[Array, "H dh S"], ...]
     context_keys: Float[Array, "L H dh K"]  # cross-attention onto z, computed once
     context_values: Float[Array, "L H dh K"]
+    # with one latent (K = 1): each layer's cross-attention output, the same for every query
+    # (its softmax weight is exactly 1), computed once; unused (zeros) for K > 1
+    context_out: Float[Array, "L D"]
     length: Int[Array, ""]  # positions written so far
     previous: Float[Array, " d"]  # the last token written (for velocity features)
     goal: Float[Array, " d"]
@@ -62,11 +65,12 @@ def _self_attention(block: ResidualAttention, h, x, keys, values, p):
     return _residual(block, h, attention.out(mixed.reshape(h.shape)))
 
 
-def _cross_attention(block: ResidualAttention, h, keys, values):
-    """Attention of ``h`` (..., D) onto the latent's ``keys``/``values`` (H, dh, K)."""
+def _cross_attention(block: ResidualAttention, h, keys, values, out):
+    """Attention of ``h`` (..., D) onto the latent's ``keys``/``values`` (H, dh, K); with one
+    key, its precomputed output ``out`` (D,) (the query is not needed)."""
     attention = block.attention
-    if keys.shape[-1] == 1:  # one key: its softmax weight is exactly 1, the query is not needed
-        return _residual(block, h, attention.out(values[..., 0].reshape(-1)))  # (D,), shared by every beam
+    if keys.shape[-1] == 1:
+        return _residual(block, h, out)  # shared by every beam
     x = block.norm(h) if block.pre_norm else h
     q = attention.query(x).reshape(*x.shape[:-1], attention.heads, -1)
     scores = jnp.einsum("...hd,hdk->...hk", q * (1.0 / math.sqrt(q.shape[-1])), keys)
@@ -106,7 +110,8 @@ def _advance(decoder: Decoder, cache: DecoderCache, token, time):
         kv = block.attention.key_value(x).reshape(*x.shape[:-1], 2, block.attention.heads, -1)
         keys[i], values[i] = _write(keys[i], kv[..., 0, :, :], p), _write(values[i], kv[..., 1, :, :], p)
         h = _self_attention(block, h, x, keys[i], values[i], p)
-        h = _cross_attention(layer.cross_attention, h, cache.context_keys[i], cache.context_values[i])
+        h = _cross_attention(layer.cross_attention, h, cache.context_keys[i], cache.context_values[i],
+                             cache.context_out[i])  # fmt: skip
         h = layer.mlp(h)
     if decoder.final_norm is not None:
         h = decoder.final_norm(h)
@@ -131,11 +136,17 @@ def init_cache(
     context = decoder.latent_in(z)
     ctx = [layer.cross_attention.attention.project_kv(context) for layer in decoder.layers]  # (K, H, dh)
     ctx = [(jnp.moveaxis(k, 0, -1), jnp.moveaxis(v, 0, -1)) for k, v in ctx]  # (H, dh, K)
+    if z.shape[0] == 1:  # one latent: the cross-attention output is its value through `out`
+        context_out = jnp.stack([layer.cross_attention.attention.out(v[..., 0].reshape(-1))
+                                 for layer, (_, v) in zip(decoder.layers, ctx, strict=True)])  # fmt: skip
+    else:
+        context_out = jnp.zeros((layers, dim))
     zeros = jnp.zeros((heads, dim // heads, capacity))
     horizon = jnp.asarray(horizon)
     cache = DecoderCache(
         keys=(zeros,) * layers, values=(zeros,) * layers, context_keys=jnp.stack([k for k, _ in ctx]),
-        context_values=jnp.stack([v for _, v in ctx]), length=jnp.asarray(0), previous=goal, goal=goal,
+        context_values=jnp.stack([v for _, v in ctx]), context_out=context_out, length=jnp.asarray(0),
+        previous=goal, goal=goal,
         horizon=horizon,
     )  # fmt: skip
     cache, _, _ = _advance(decoder, cache, goal, horizon - 1)

@@ -189,8 +189,19 @@ def _flag(value: bool) -> Array:
 
 
 def _step(model, state: StreamState, cons: Constraints, observed, use_observed, kinematics):
-    norm, decoder, R = model.normalizer, model.cvae.decoder, state.beams
+    norm = model.normalizer
     horizon = state.cache.keys[0].shape[-1]  # (H, dh, capacity): capacity = horizon
+    done = state.step >= horizon - 1  # past the last sample: keep the state, return the goal
+    # one conditional rather than a select of every state array (fewer ops per control tick)
+    return jax.lax.cond(
+        done,
+        lambda: (state, norm.decode(state.goal)),
+        lambda: _advance_stream(model, state, cons, observed, use_observed, kinematics, horizon),
+    )
+
+
+def _advance_stream(model, state: StreamState, cons: Constraints, observed, use_observed, kinematics, horizon: int):
+    norm, decoder, R = model.normalizer, model.cvae.decoder, state.beams
     ncons = _normalised(cons, norm.mean, norm.scale)
     token = jnp.where(use_observed, norm.encode(observed), state.pending)
     cache, mean, std = decode_step(decoder, state.cache, token)
@@ -202,14 +213,11 @@ def _step(model, state: StreamState, cons: Constraints, observed, use_observed, 
     )  # fmt: skip
     best = jnp.argmax(total[0])
     x = cand[0, best]
-    done = j >= horizon - 1
     new = StreamState(
         cache=cache, pending=x, previous=token, score=total[0, best], step=j + 1, draws=state.draws,
         goal=state.goal, temperature=state.temperature, feasible=state.feasible & ok[0, best], beams=R,
     )  # fmt: skip
-    new = jax.tree.map(lambda a, b: jnp.where(done, a, b), state, new)  # past the end: keep state
-    setpoint = jnp.where(done, norm.decode(state.goal), norm.decode(x))
-    return new, setpoint
+    return new, norm.decode(x)
 
 
 _step_jit = jax.jit(_step)
