@@ -98,22 +98,23 @@ def attend(
     return _attend(q, k, v, mask) if manual else _attend_plain(q, k, v, mask)
 
 
-def _attend_plain(q, k, v, mask):
+def _softmax_numerator(q, k, mask):
+    """``exp(scores - row max)`` (H, n, s) of the scaled, masked scores (masked entries exactly 0)."""
     scores = jnp.einsum("nhd,shd->hns", q * (1.0 / math.sqrt(q.shape[-1])), k)
     if mask is not None:
         scores = jnp.where(mask[None], scores, NEG_INF)
-    weights = jnp.exp(scores - jax.lax.stop_gradient(scores.max(axis=-1, keepdims=True)))
+    return jnp.exp(scores - jax.lax.stop_gradient(scores.max(axis=-1, keepdims=True)))
+
+
+def _attend_plain(q, k, v, mask):
+    weights = _softmax_numerator(q, k, mask)
     total = jnp.swapaxes(weights.sum(axis=-1), 0, 1)[..., None]  # (n, H, 1)
     return jnp.einsum("hns,shd->nhd", weights, v) / total
 
 
 def _attend_forward(q, k, v, mask):
-    scale = 1.0 / math.sqrt(q.shape[-1])
-    scores = jnp.einsum("nhd,shd->hns", q * scale, k)
-    if mask is not None:
-        scores = jnp.where(mask[None], scores, NEG_INF)
-    weights = jnp.exp(scores - scores.max(axis=-1, keepdims=True))
-    weights = weights / weights.sum(axis=-1, keepdims=True)  # (H, n, s); masked entries exactly 0
+    weights = _softmax_numerator(q, k, mask)
+    weights = weights / weights.sum(axis=-1, keepdims=True)  # (H, n, s), kept for the backward pass
     out = jnp.einsum("hns,shd->nhd", weights, v)
     return out, (q, k, v, out, weights)
 
