@@ -60,7 +60,8 @@ _MULTI = dict(space="ee", val_robot="jaco", test_robot="panda")
 # baselines at the same 3,000 steps. On a GPU, pass --set batch_size=null (the paper's 256 / 128).
 _CPU = dict(batch_size=64)
 RECIPES: dict[str, Recipe] = {
-    # Trained on one GPU (H200, 4 runs sharing it): stopped by a 7.5-minute limit at 17,500 steps.
+    # Trained on one H100 shared by 4 runs (benchmarks/RESULTS.md, GPU sweep 2): stopped by its 7.7-minute
+    # limit at 17,500 of the 20,000 planned steps; the shipped weights are its best-validation step 13,500.
     "panda-ee": Recipe(("panda",), "ee", steps=20_000, lr_schedule="cosine", model_overrides={"embed_dim": 64},
                        note="Panda end-effector positions (m); trained on one H100 (sharing it with three other runs)"),
     "panda-joint": Recipe(("panda",), "joint", steps=2_750, **_CPU, note="Panda joint positions (rad)"),
@@ -128,11 +129,11 @@ def train(name: str, args: argparse.Namespace) -> None:
     unknown = set(overrides) - model_keys - recipe_keys
     if unknown:
         raise SystemExit(f"--set: unknown keys {sorted(unknown)}")
-    recipe = dataclasses.replace(recipe, **{k: v for k, v in overrides.items() if k in recipe_keys})
-    model_config = dataclasses.replace(
-        named_config(recipe.config, 3 if recipe.space == "ee" else 7),
-        **{**recipe.model_overrides, **{k: v for k, v in overrides.items() if k in model_keys}},
-    )
+    # the run's header records the recipe as run: --set model fields join its model_overrides
+    model_overrides = {**recipe.model_overrides, **{k: v for k, v in overrides.items() if k in model_keys}}
+    recipe = dataclasses.replace(recipe, **{k: v for k, v in overrides.items() if k in recipe_keys},
+                                 model_overrides=model_overrides)  # fmt: skip
+    model_config = dataclasses.replace(named_config(recipe.config, 3 if recipe.space == "ee" else 7), **model_overrides)
     run_name = name + (f"-{args.suffix}" if args.suffix else "")
     train_x, val_x, _, meta = splits(recipe, Path(args.data_dir))
     cfg = TrainConfig(
