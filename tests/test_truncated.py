@@ -86,3 +86,16 @@ def test_deep_tail_elements_do_not_change_the_others():
     with_tail = jax.jit(truncated_from_uniform)(jnp.append(u, 0.3), jnp.append(lower, 40.0), jnp.append(upper, 41.0))
     np.testing.assert_array_equal(near, with_tail[:5])
     assert 40.0 <= float(with_tail[5]) <= 41.0
+
+
+def test_vmapped_quantile_equals_single_calls_with_and_without_deep_tail_rows():
+    """Under vmap the deep-tail cond covers the whole batch (a custom batching rule): rows in
+    and out of the deep tail each equal their unbatched call, nested vmaps included."""
+    from guided_jax.decode.truncated import _quantile
+
+    rows = jnp.array([[-0.5, -3.0, -10.0], [-0.1, -40.0, -2.0], [-29.0, -1.0, -500.0], [-0.7, -0.2, -5.0]])
+    single = jnp.stack([jax.jit(_quantile)(row) for row in rows])
+    np.testing.assert_array_equal(jax.jit(jax.vmap(_quantile))(rows), single)
+    np.testing.assert_array_equal(jax.jit(jax.vmap(jax.vmap(_quantile)))(rows[:, None]), single[:, None])
+    pick = jnp.array([0, 3])  # no row in the deep tail: Newton skipped
+    np.testing.assert_array_equal(jax.vmap(_quantile)(rows[pick]), single[pick])

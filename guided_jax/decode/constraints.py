@@ -350,23 +350,40 @@ class Spheres(eqx.Module):
 
     def _depth(self, point, previous, grow: float) -> Float[Array, "*B O"]:
         """``(grow r_o)² - d_o²``: d_o from each centre to ``point``, or to the segment from ``previous``."""
-        point = point[..., None, :]  # (*B, 1, 3) against the centres (O, 3)
-        nearest = point if previous is None else nearest_on_segment(previous[..., None, :], point, self.center)
-        diff = nearest - self.center
+        point = _coordinates(point[..., None, :])  # (*B, 1) each, against the centres' (O,)
+        center = _coordinates(self.center)
+        nearest = point if previous is None else _nearest(_coordinates(previous[..., None, :]), point, center)
+        diff = [n - c for n, c in zip(nearest, center, strict=True)]
         return jnp.square(self.radius * grow) - _dot3(diff, diff)
 
 
 def nearest_on_segment(a: Float[Array, "*B 3"], b: Float[Array, "*B 3"], c: Float[Array, "*B 3"]) -> Array:
     """The point of the segment ``a -> b`` nearest to ``c`` (broadcasting over leading axes)."""
-    ab, ac = b - a, c - a
-    t = _dot3(ac, ab) / jnp.maximum(_dot3(ab, ab), 1e-12)
-    return a + jnp.clip(t, 0.0, 1.0)[..., None] * ab
+    return jnp.stack(jnp.broadcast_arrays(*_nearest(_coordinates(a), _coordinates(b), _coordinates(c))), axis=-1)
 
 
-def _dot3(u: Float[Array, "*B 3"], v: Float[Array, "*B 3"]) -> Float[Array, "*B"]:
-    """Dot products over the last axis of size 3 as three adds: the same sum as a reduction,
+# Points as their three coordinate arrays: XLA's CPU backend fuses the penalty into one loop
+# and recomputes whatever feeds a slice of the last axis once per slice, so slicing x, y, z
+# out of intermediate (..., 3) arrays multiplied the work (measured: the obstacle penalty of
+# vmapped beam search, 4 problems x 25 beams, took 0.95 ms per step; unvmapped 40x less).
+
+
+def _coordinates(x: Float[Array, "*B 3"]) -> list[Float[Array, "*B"]]:
+    return [x[..., 0], x[..., 1], x[..., 2]]
+
+
+def _nearest(a: list, b: list, c: list) -> list:
+    """Coordinates of the point of the segment ``a -> b`` nearest to ``c`` (coordinate lists)."""
+    ab = [bi - ai for ai, bi in zip(a, b, strict=True)]
+    ac = [ci - ai for ai, ci in zip(a, c, strict=True)]
+    t = jnp.clip(_dot3(ac, ab) / jnp.maximum(_dot3(ab, ab), 1e-12), 0.0, 1.0)
+    return [ai + t * abi for ai, abi in zip(a, ab, strict=True)]
+
+
+def _dot3(u: list, v: list) -> Array:
+    """The dot product of two coordinate lists as three adds: the same sum as a reduction,
     which XLA's CPU backend runs slowly at this size (~410 µs per beam-25 step, measured)."""
-    return u[..., 0] * v[..., 0] + u[..., 1] * v[..., 1] + u[..., 2] * v[..., 2]
+    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
 
 
 def _count(requested, present: int, name: str) -> int:

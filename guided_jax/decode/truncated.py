@@ -36,18 +36,26 @@ def _tail_quantile(log_p: Float[Array, "..."]) -> Float[Array, "..."]:
     return x
 
 
+@jax.custom_batching.custom_vmap
 def _quantile(log_p: Float[Array, "..."]) -> Float[Array, "..."]:
     """x with log Phi(x) = log_p (any log_p <= 0), to float32 accuracy.
 
     Above the deep tail (log_p > -30) ``ndtri(exp(log_p))`` is already as accurate as Newton's
     method (max relative error 3e-7 against float64 for both; tested), so Newton runs only when
     some element is in the deep tail: a ``lax.cond`` over the whole array, which skips it in
-    the usual case of bounds that are inactive or near the mean (under ``jax.vmap`` both run).
+    the usual case of bounds that are inactive or near the mean. Under ``jax.vmap`` too the
+    cond is over the whole batched array (``_quantile_batched``): vmap's own rule would make it
+    a select that always runs Newton (measured: vmapped beam-25 generate 2.6x slower on CPU).
     """
     direct = ndtri(jnp.exp(jnp.maximum(log_p, _DEEP_TAIL)))
     tail = log_p <= _DEEP_TAIL
     newton = lambda x: jnp.where(tail, _tail_quantile(jnp.minimum(log_p, _DEEP_TAIL)), x)  # noqa: E731
     return jax.lax.cond(tail.any(), newton, lambda x: x, direct)
+
+
+@_quantile.def_vmap
+def _quantile_batched(axis_size, in_batched, log_p):
+    return _quantile(log_p), in_batched[0]  # elementwise: the batch is just more elements
 
 
 def truncated_from_uniform(
