@@ -80,6 +80,8 @@ def main() -> None:
     )
     parser.add_argument("--manual-backward", choices=["auto", "on", "off"], default="auto",
                         help="our attention's hand-written backward (auto: on CPU only)")  # fmt: skip
+    parser.add_argument("--fused-kernel", choices=["auto", "on", "off"], default="off",
+                        help="our attention as one Pallas kernel per head (auto: on GPUs)")  # fmt: skip
     parser.add_argument("--json", default="benchmarks/out/train.json")
     args = parser.parse_args()
     if args.steps < 1 or args.batch < 1:
@@ -89,6 +91,7 @@ def main() -> None:
             parser.error("--causal-block must be positive")
         attention.CAUSAL_BLOCK = args.causal_block  # read when the step is traced
     attention.MANUAL_BACKWARD = {"auto": None, "on": True, "off": False}[args.manual_backward]
+    attention.FUSED_KERNEL = {"auto": None, "on": True, "off": False}[args.fused_kernel]
 
     config = named_config(args.config, args.data_dim)
     if not 3 <= args.horizon <= config.max_horizon:

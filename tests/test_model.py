@@ -59,6 +59,52 @@ def test_attention_backward_matches_autodiff_of_reference(heads, dh, n, s, manua
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize("heads,dh,n,s,kind", [(8, 2, 63, 63, "causal"), (8, 2, 20, 33, "mask"), (2, 4, 5, 3, "none")])
+def test_pallas_attention_kernel_equals_plain_attention(heads, dh, n, s, kind):
+    """The fused Pallas kernels (interpreted here) against the plain masked form under autodiff:
+    values and gradients, a fully masked query row included, and vmapped against a loop."""
+    from guided_jax.model.fused_attention import fused_attend
+
+    kq, kk, kv, km, kw = jax.random.split(jax.random.key(n + s), 5)
+    q, w = jax.random.normal(kq, (n, heads, dh)), jax.random.normal(kw, (n, heads, dh))
+    k, v = jax.random.normal(kk, (s, heads, dh)), jax.random.normal(kv, (s, heads, dh))
+    mask = {"causal": jnp.tril(jnp.ones((n, s), dtype=bool)), "none": None,
+            "mask": jax.random.bernoulli(km, 0.6, (n, s)).at[3].set(False)}[kind]  # fmt: skip
+    causal = kind == "causal"
+
+    def fused(q, k, v):
+        return fused_attend(q, k, v, None if causal else mask, causal=causal, interpret=True)
+
+    def plain(q, k, v):
+        return attention._attend_plain(q, k, v, mask)
+
+    np.testing.assert_allclose(fused(q, k, v), plain(q, k, v), rtol=1e-5, atol=1e-6)
+    for a, b in zip(_attention_gradients(fused, q, k, v, w), _attention_gradients(plain, q, k, v, w), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    batch = jnp.stack([q, 0.5 * q, -q])
+    np.testing.assert_allclose(jax.vmap(fused, in_axes=(0, None, None))(batch, k, v),
+                               jnp.stack([plain(x, k, v) for x in batch]), rtol=1e-5, atol=1e-6)  # fmt: skip
+
+
+def test_pallas_attention_kernel_serves_the_model(model, monkeypatch):
+    """With FUSED_KERNEL on, the whole CVAE's loss and gradients equal those of the plain form."""
+    from guided_jax.train.losses import elbo_terms
+
+    x = jax.random.normal(jax.random.key(5), (2, 8, 3))
+
+    def loss(cvae):
+        rec, kl = jax.vmap(lambda xi: elbo_terms(cvae, xi, key=jax.random.key(1)))(x)
+        return (rec + kl).sum()
+
+    monkeypatch.setattr(attention, "FUSED_KERNEL", False)
+    plain_loss, plain_grad = eqx.filter_value_and_grad(loss)(model.cvae)
+    monkeypatch.setattr(attention, "FUSED_KERNEL", True)
+    fused_loss, fused_grad = eqx.filter_value_and_grad(loss)(model.cvae)
+    np.testing.assert_allclose(fused_loss, plain_loss, rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(fused_grad), jax.tree.leaves(plain_grad), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5)
+
+
 @pytest.mark.parametrize("n", [1, CPU_CAUSAL_BLOCK - 3, CPU_CAUSAL_BLOCK, 2 * CPU_CAUSAL_BLOCK + 5])
 def test_blocked_causal_attention_equals_masked_attention(n, monkeypatch):
     """causal_attend (query blocks, keys up to each block's end) equals attend with the causal

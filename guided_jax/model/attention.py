@@ -77,10 +77,24 @@ class LayerNorm(eqx.Module):
 MANUAL_BACKWARD: bool | None = None
 CAUSAL_BLOCK: int | None = None  # queries per block of causal_attend; None: 16 on CPU, unblocked elsewhere
 CPU_CAUSAL_BLOCK = 16  # measured on CPU: 16 and 8 alike, 32 slower
+# One Pallas kernel per (example, head), forward and backward (``fused_attention``): the
+# (H, n, s) tensors never reach memory. False: off; True: on (on a non-GPU backend in Pallas'
+# interpreter, for tests); None: on GPUs.
+FUSED_KERNEL: bool | None = False
 
 
 def _on_cpu() -> bool:
     return jax.default_backend() == "cpu"
+
+
+def _fused() -> bool:
+    return jax.default_backend() == "gpu" if FUSED_KERNEL is None else FUSED_KERNEL
+
+
+def _fused_attend(q, k, v, mask, causal: bool = False):
+    from guided_jax.model.fused_attention import fused_attend
+
+    return fused_attend(q, k, v, mask, causal=causal, interpret=jax.default_backend() != "gpu")
 
 
 def attend(
@@ -94,6 +108,8 @@ def attend(
     forward + backward: 57.7-60.1 against 83.3 ms). Elsewhere (``MANUAL_BACKWARD``) the plain
     forward, which normalises after mixing the values (one pass fewer over the weights).
     """
+    if _fused():
+        return _fused_attend(q, k, v, mask)
     manual = _on_cpu() if MANUAL_BACKWARD is None else MANUAL_BACKWARD
     return _attend(q, k, v, mask) if manual else _attend_plain(q, k, v, mask)
 
@@ -144,6 +160,8 @@ def causal_attend(
     ``CPU_CAUSAL_BLOCK`` queries, each attending only to the keys up to its last query: the
     (H, n, n) tensors' blocks above the diagonal are never formed (measured on the 2-core CPU,
     B 256, T 63, 8 heads x 2, forward + backward: 31 against 58 ms for the masked product)."""
+    if _fused():
+        return _fused_attend(q, k, v, None, causal=True)
     n = q.shape[0]
     block = CAUSAL_BLOCK or (CPU_CAUSAL_BLOCK if _on_cpu() else n)
     blocks = []
