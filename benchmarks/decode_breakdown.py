@@ -30,7 +30,8 @@ VARIANTS = ("base", "no-gather", "no-decode", "no-score")
 
 def _remove(variant: str) -> None:
     if variant == "no-gather":
-        beam.select_beams = lambda cache, parent: cache
+        decode = beam.decode_beams
+        beam.decode_beams = lambda decoder, cache, tokens, parent=None: decode(decoder, cache, tokens)
     elif variant == "no-decode":
         beam.decode_beams = lambda decoder, cache, tokens: (cache, tokens, jnp.full_like(tokens, 0.1))
     elif variant == "no-score":

@@ -86,6 +86,11 @@ def test_beam_steps_equal_single_steps_of_each_beam(num_latents):
                 single, single_mean, single_std = decode_step(decoder, single, token)
             np.testing.assert_allclose(mean[b], single_mean, rtol=1e-5, atol=1e-5)
             np.testing.assert_allclose(std[b], single_std, rtol=1e-5, atol=1e-6)
+    fused, mean_fused, _ = decode_beams(decoder, batched, tokens[0], parents[1])  # gather fused into the writes
+    gathered, mean_gathered, _ = decode_beams(decoder, select_beams(batched, parents[1]), tokens[0])
+    np.testing.assert_array_equal(mean_fused, mean_gathered)
+    for a, b in zip(jax.tree.leaves(fused), jax.tree.leaves(gathered), strict=True):
+        np.testing.assert_array_equal(a, b)
     one = tile_beams(cache, 1)
     assert one.keys[0].shape == cache.keys[0].shape  # no beam axis for a single beam
     one, mean, _ = decode_beams(decoder, select_beams(one, jnp.array([0])), tokens[0, :1])

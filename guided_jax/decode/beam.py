@@ -8,8 +8,9 @@ position to the candidate: paper §II-E's |ee - o| for a step that ends nearest 
 that would jump through a sphere between two samples outside it is penalised too), plus the
 same for the step after the candidate and the search aids described at ``OBSTACLE_LOOKAHEAD``.
 The top S of the S × S extensions continue: one ``top_k`` over the flattened axis and one
-gather of every state array (the KV caches included) by the parents' indices. With S = 1 and
-no obstacles it draws exactly what plain sampling draws with the same key (tested).
+gather of every state array by the parents' indices (for the KV caches, fused into the new
+token's write: ``decode_beams(..., parent)``). With S = 1 and no obstacles it draws exactly
+what plain sampling draws with the same key (tested).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from guided_jax.decode.cache import decode_beams, init_cache, select_beams, tile_beams
+from guided_jax.decode.cache import decode_beams, init_cache, tile_beams
 from guided_jax.decode.constraints import Constraints
 from guided_jax.decode.generate import GenerateResult, _end_effector, _guided, _guided_draw, _normalised, _satisfaction
 from guided_jax.decode.truncated import uniform
@@ -136,11 +137,10 @@ def beam_generate(
         top_score, index = jax.lax.top_k(total, S)
         parent = index // S
         x = cand.reshape(-1, cand.shape[-1])[index]
-        cache = select_beams(cache, parent)
         body = body[parent].at[:, j - 1].set(x)
         logp = logp[parent] + cand_logp.reshape(-1)[index]
         feasible = feasible[parent] & cand_ok.reshape(-1)[index]
-        cache, mean, std = decode_beams(decoder, cache, x)
+        cache, mean, std = decode_beams(decoder, cache, x, parent)  # the parents' caches gathered in
         return (cache, mean, std, x, x_t[parent], top_score, logp, body, feasible), None
 
     steps = jnp.arange(1, horizon - 1)

@@ -95,11 +95,19 @@ def _write(a, new, p):
     return jax.lax.dynamic_update_slice(a, new[..., None], (0,) * (a.ndim - 1) + (p,))
 
 
-def _advance(decoder: Decoder, cache: DecoderCache, token, time):
+def _gather_write(a, parent, new, p):
+    """``a[parent]`` (B, H, dh, S) with ``new`` (B, H, dh) at position ``p``, in one pass: the
+    parents' gather and the new token's write as one select (a gather, then a write into it,
+    made XLA CPU copy each array once more: measured 38-42 against 32-33 ms per beam-25 generate)."""
+    return jnp.where(jnp.arange(a.shape[-1]) == p, new[..., None], a[parent])
+
+
+def _advance(decoder: Decoder, cache: DecoderCache, token, time, parent=None):
     """Write ``token`` (..., d) at position ``cache.length``; return the cache and its
     prediction (mean, std (..., d)). Each layer writes its new key and value into the cache
     before reading it: reading the carried cache first and writing it after made XLA copy
-    every cache array twice per step (measured: half the decoder's time at 25 beams)."""
+    every cache array twice per step (measured: half the decoder's time at 25 beams). With
+    ``parent`` (B,) the beams first continue from those beams' caches (:func:`_gather_write`)."""
     p = cache.length
     features, velocity = _features(decoder, token, cache.previous, cache.goal, p)
     h = decoder.embed(features, time)
@@ -108,7 +116,11 @@ def _advance(decoder: Decoder, cache: DecoderCache, token, time):
         block = layer.self_attention
         x = block.norm(h) if block.pre_norm else h
         kv = block.attention.key_value(x).reshape(*x.shape[:-1], 2, block.attention.heads, -1)
-        keys[i], values[i] = _write(keys[i], kv[..., 0, :, :], p), _write(values[i], kv[..., 1, :, :], p)
+        if parent is None:
+            keys[i], values[i] = _write(keys[i], kv[..., 0, :, :], p), _write(values[i], kv[..., 1, :, :], p)
+        else:
+            keys[i] = _gather_write(keys[i], parent, kv[..., 0, :, :], p)
+            values[i] = _gather_write(values[i], parent, kv[..., 1, :, :], p)
         h = _self_attention(block, h, x, keys[i], values[i], p)
         h = _cross_attention(layer.cross_attention, h, cache.context_keys[i], cache.context_values[i],
                              cache.context_out[i])  # fmt: skip
@@ -193,13 +205,16 @@ def select_beams(cache: DecoderCache, parent: Int[Array, " B"]) -> DecoderCache:
 
 
 def decode_beams(
-    decoder: Decoder, cache: DecoderCache, tokens: Float[Array, "B d"]
+    decoder: Decoder, cache: DecoderCache, tokens: Float[Array, "B d"], parent: Int[Array, " B"] | None = None
 ) -> tuple[DecoderCache, Float[Array, "B d"], Float[Array, "B d"]]:
-    """:func:`decode_step` of every beam of a :func:`tile_beams` cache at once."""
+    """:func:`decode_step` of every beam of a :func:`tile_beams` cache at once; with ``parent``,
+    beam b first continues from beam ``parent[b]`` (``select_beams`` fused into the cache writes)."""
     if _single(cache):
         cache, mean, std = decode_step(decoder, cache, tokens[0])
         return cache, mean[None], std[None]
-    return _advance(decoder, cache, tokens, cache.length - 1)
+    if parent is not None:
+        cache = cache._replace(previous=cache.previous[parent])
+    return _advance(decoder, cache, tokens, cache.length - 1, parent)
 
 
 def mean_path(

@@ -63,7 +63,7 @@ import jax
 import jax.numpy as jnp
 
 from guided_jax.decode.beam import NEG, score_candidates
-from guided_jax.decode.cache import decode_beams, init_cache, select_beams, tile_beams
+from guided_jax.decode.cache import decode_beams, init_cache, tile_beams
 from guided_jax.decode.constraints import Constraints
 from guided_jax.decode.generate import GenerateResult, _normalised, _satisfaction, _via_reached
 from guided_jax.model.attention import input_major
@@ -133,13 +133,12 @@ def cbs_generate(
         index, alive = _bank_select(total.reshape(-1), bank.reshape(-1), valid.reshape(-1), banks, S)
         parent = index // R
         x = cand.reshape(-1, cand.shape[-1])[index]
-        cache = select_beams(cache, parent)
         body = body[parent].at[:, j - 1].set(x)
         score = jnp.where(alive, total.reshape(-1)[index], NEG)
         logp = logp[parent] + cand_logp.reshape(-1)[index]
         feasible = feasible[parent] & cand_ok.reshape(-1)[index]
         met = cand_met.reshape(-1, V)[index]
-        cache, mean, std = decode_beams(decoder, cache, x)
+        cache, mean, std = decode_beams(decoder, cache, x, parent)  # the parents' caches gathered in
         return (cache, mean, std, x, x_t[parent], score, logp, body, feasible, met, alive), None
 
     steps = jnp.arange(1, horizon - 1)
