@@ -92,17 +92,18 @@ def score_draws(u, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperat
         grow = 1 + NEAR_MARGIN
         near = obstacles.near(ee_mean, ee_t, grow) | obstacles.near(ee_after, ee_mean, grow)  # (B,)
         odd = jnp.arange(u.shape[1]) % 2 == 1
-        return near[:, None] & odd[None]
+        return jnp.where(near[:, None] & odd[None], EXPLORE_NEAR_OBSTACLES, 1.0)
 
     def penalty(cand):  # (B, R): the candidate's swept step and the step after it
         ee_t, ee_cand = jax.vmap(end_effector)(x_t), jax.vmap(jax.vmap(end_effector))(cand)
         after = jax.vmap(jax.vmap(end_effector))(step_after(cand, x_t[:, None]))
         return obstacles.penalty(ee_cand, ee_t[:, None]) + obstacles.penalty(after, ee_cand)
 
-    zeros = jnp.zeros(u.shape[:2], u.dtype)
-    widen = jax.lax.cond(any_obstacle, widening, lambda: jnp.zeros(u.shape[:2], bool))
-    per_beam = jax.tree.map(lambda a: a[:, None], g)  # (B, 1, d): shared by the beam's candidates
-    cand = _guided_draw(u, per_beam, widen, EXPLORE_NEAR_OBSTACLES)  # all B x R at once: no vmap
+    ones, zeros = jnp.ones(u.shape[:2], u.dtype), jnp.zeros(u.shape[:2], u.dtype)
+    widen = jax.lax.cond(any_obstacle, widening, lambda: ones)
+    per_candidate = jax.tree.map(lambda a: a[:, None], g)
+    per_candidate = per_candidate._replace(std=per_candidate.std * widen[..., None])
+    cand = _guided_draw(u, per_candidate)  # all B x R at once: no vmap
     ok = jnp.broadcast_to(g.feasible[:, None], u.shape[:2])
     cand_logp = -gaussian_nll(cand, mean[:, None], std[:, None]).sum(-1)
     penalty = jax.lax.cond(any_obstacle, penalty, lambda _: zeros, cand)

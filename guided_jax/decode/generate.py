@@ -22,7 +22,7 @@ from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from guided_jax.decode.cache import decode_step, init_cache
 from guided_jax.decode.constraints import Box, Constraints, as_constraints, nearest_on_segment
-from guided_jax.decode.truncated import from_interval, interval, uniform
+from guided_jax.decode.truncated import truncated_from_uniform, uniform
 from guided_jax.model.attention import input_major
 from guided_jax.model.trained import TrajectoryModel
 from guided_jax.train.losses import gaussian_nll
@@ -145,27 +145,12 @@ def _guided(mean, std, x_t, x_prev, j, cons: Constraints, scale, temperature, go
     return Guided(post_mean, post_std, lower, upper, feasible)
 
 
-def _guided_draw(u: Float[Array, "... d"], g: Guided, widen=None, wide: float = 1.0) -> Float[Array, "... d"]:
+def _guided_draw(u: Float[Array, "... d"], g: Guided) -> Float[Array, "... d"]:
     """Samples of the guided predictive ``g`` ((d,) fields, or any shape broadcasting with
-    ``u``) from uniform draws ``u`` (``truncated.uniform``): one array, no vmap needed. With
-    ``widen`` (``u``'s shape less d, true where the std is ``wide`` times larger), the costly
-    part of the truncation is computed for ``g``'s shape at both widths, not per draw."""
-    if widen is None:
-        return _draw_at(u, g, g.std, interval(*_standard_bounds(g, g.std)))
-    narrow, broad = interval(*_standard_bounds(g, g.std)), interval(*_standard_bounds(g, g.std * wide))
-    widen = widen[..., None]
-    iv = jax.tree.map(lambda n, b: jnp.where(widen, b, n), narrow, broad)
-    return _draw_at(u, g, g.std * jnp.where(widen, wide, 1.0), iv)
-
-
-def _standard_bounds(g: Guided, std):
-    safe_std = jnp.where(std > 0, std, 1.0)
-    return (g.lower - g.mean) / safe_std, (g.upper - g.mean) / safe_std
-
-
-def _draw_at(u, g: Guided, std, iv):
-    safe_std = jnp.where(std > 0, std, 1.0)
-    x = jnp.where(std > 0, g.mean + safe_std * from_interval(u, iv), jnp.clip(g.mean, g.lower, g.upper))
+    ``u``) from uniform draws ``u`` (``truncated.uniform``): one array, no vmap needed."""
+    safe_std = jnp.where(g.std > 0, g.std, 1.0)
+    z = truncated_from_uniform(u, (g.lower - g.mean) / safe_std, (g.upper - g.mean) / safe_std)
+    x = jnp.where(g.std > 0, g.mean + safe_std * z, jnp.clip(g.mean, g.lower, g.upper))
     return jnp.where(g.lower == g.upper, g.lower, x)
 
 

@@ -13,7 +13,6 @@ can vmap only the key-to-uniform step and sample the whole batch as one array.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -64,33 +63,14 @@ def truncated_from_uniform(
 ) -> Float[Array, "..."]:
     """The N(0, 1) quantile truncated to ``[lower, upper]`` at ``u`` in (0, 1) (elementwise,
     broadcasting; lower < upper): samples when ``u`` is uniform."""
-    return from_interval(u, interval(lower, upper))
-
-
-class Interval(NamedTuple):
-    """A standardised interval prepared for :func:`from_interval` (its ``log_ndtr`` of both
-    ends, the costly part, computed once for every draw that shares it)."""
-
-    flip: Array
-    a: Array
-    b: Array
-    log_a: Array
-    log_b: Array
-
-
-def interval(lower: Float[Array, "..."], upper: Float[Array, "..."]) -> Interval:
     flip = (lower + upper) > 0  # orient each interval towards the accurate (lower) tail
     a = jnp.where(flip, -upper, lower)
     b = jnp.where(flip, -lower, upper)
-    return Interval(flip, a, b, log_ndtr(a), log_ndtr(b))
-
-
-def from_interval(u: Float[Array, "..."], iv: Interval) -> Float[Array, "..."]:
-    """:func:`truncated_from_uniform` at ``u`` of a prepared interval (broadcasting)."""
+    log_a, log_b = log_ndtr(a), log_ndtr(b)
     # p = Phi(b) * (u + (1 - u) * Phi(a) / Phi(b)), in logs
-    log_p = iv.log_b + jnp.log(u + (1.0 - u) * jnp.exp(iv.log_a - iv.log_b))
-    x = jnp.clip(_quantile(log_p), iv.a, iv.b)
-    return jnp.where(iv.flip, -x, x)
+    log_p = log_b + jnp.log(u + (1.0 - u) * jnp.exp(log_a - log_b))
+    x = jnp.clip(_quantile(log_p), a, b)
+    return jnp.where(flip, -x, x)
 
 
 def uniform(key: PRNGKeyArray, shape) -> Float[Array, "..."]:
