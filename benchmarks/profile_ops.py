@@ -61,14 +61,22 @@ def train_call(args):
     return call, step.lower(ours, opt_state, x, key)
 
 
-def decode_call(args):
-    from guided_jax.decode import Constraints, generate
+def _problem(width: int):
+    """The decoding benchmarks' problem: an untrained compact model of ``width``, start, goal, 3 spheres."""
+    from guided_jax.decode import Constraints
 
-    config = dataclasses.replace(named_config("compact", 3), embed_dim=args.width)
+    config = dataclasses.replace(named_config("compact", 3), embed_dim=width)
     model = init_model(config, space="ee", robot="panda", key=jax.random.key(0))
     start, goal = jnp.array([0.3, -0.2, 0.5]), jnp.array([0.5, 0.3, 0.4])
     cons = Constraints.create(3, obstacle_centers=[[0.4, 0.0, 0.45], [0.45, 0.2, 0.4], [0.35, -0.1, 0.5]],
                               obstacle_radii=0.05)  # fmt: skip
+    return model, start, goal, cons
+
+
+def decode_call(args):
+    from guided_jax.decode import generate
+
+    model, start, goal, cons = _problem(args.width)
     keys = jax.random.split(jax.random.key(3), max(args.batch, 1))
     goals = goal + 0.1 * jax.random.normal(jax.random.key(4), (max(args.batch, 1), 3))
     one = lambda k, g: generate(model, start, g, cons, key=k, beam_size=args.beams).trajectory  # noqa: E731
@@ -77,13 +85,9 @@ def decode_call(args):
 
 
 def stream_call(args):
-    from guided_jax.decode import Constraints, StreamStepper, stream_init
+    from guided_jax.decode import StreamStepper, stream_init
 
-    config = dataclasses.replace(named_config("compact", 3), embed_dim=args.width)
-    model = init_model(config, space="ee", robot="panda", key=jax.random.key(0))
-    start, goal = jnp.array([0.3, -0.2, 0.5]), jnp.array([0.5, 0.3, 0.4])
-    cons = Constraints.create(3, obstacle_centers=[[0.4, 0.0, 0.45], [0.45, 0.2, 0.4], [0.35, -0.1, 0.5]],
-                              obstacle_radii=0.05)  # fmt: skip
+    model, start, goal, cons = _problem(args.width)
     stepper = StreamStepper(model)
     fresh = lambda: stream_init(model, start, goal, key=jax.random.key(1), beam_size=args.beams)  # noqa: E731
     holder = {"state": fresh(), "ticks": 0}
