@@ -3,8 +3,8 @@
 For the paper's small heads (8 heads of size 2, at most 64 queries and keys) XLA forms the
 (H, n, s) score, weight and gradient tensors in GPU memory and makes several passes over them.
 Here each program holds one head's whole (n, s) tile in registers: the forward writes only the
-output and each row's softmax maximum and sum, and the backward recomputes the weights from them, so nothing
-of size n × s touches memory. Products over the head size are broadcast-multiply-adds (a head
+output and each row's softmax maximum and sum, and the backward recomputes the weights from
+them, so nothing of size n × s touches memory. Products over the head size are broadcast-multiply-adds (a head
 of size 2 is far below a tensor-core tile). Queries and keys are padded to powers of two
 (padded keys are masked, padded queries dropped).
 
