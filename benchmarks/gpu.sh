@@ -7,7 +7,7 @@
 # profile of the fused step; then vmapped beam-25 decoding over 1,024 goals with one part removed
 # at a time. Run nothing else on the machine meanwhile (simulating a dataset on its cores slowed
 # both models ~1.8x in session 5). Each command has its own time limit so that one failure or
-# hang leaves the rest measured.
+# hang leaves the rest measured. The paper-config plateau run is benchmarks/gpu_plateau.sh.
 set -uo pipefail
 out=${1:?usage: benchmarks/gpu.sh OUTDIR}
 mkdir -p "$out"
