@@ -89,14 +89,16 @@ def _bias_spec(n_pad, s_pad):
     return pl.BlockSpec((n_pad, s_pad), lambda h: (0, 0))
 
 
-def _compiler_params():
+def _compiler_params(tile: int):
+    """4 warps for the paper's tiles (64 x 64: 32 floats of each tile per thread), 8 above."""
     from jax.experimental.pallas import triton as plgpu
 
-    return plgpu.CompilerParams(num_warps=4, num_stages=1)
+    return plgpu.CompilerParams(num_warps=4 if tile <= 64 * 64 else 8, num_stages=1)
 
 
 def _call(kernel, out_shape, in_specs, out_specs, heads, interpret):
-    params = {} if interpret else {"compiler_params": _compiler_params()}
+    tile = in_specs[3].block_shape[0] * in_specs[3].block_shape[1]  # the (n_pad, s_pad) bias block
+    params = {} if interpret else {"compiler_params": _compiler_params(tile)}
     return pl.pallas_call(kernel, out_shape=out_shape, grid=(heads,), in_specs=in_specs, out_specs=out_specs,
                           interpret=interpret, **params)  # fmt: skip
 
