@@ -99,3 +99,22 @@ def test_vmapped_quantile_equals_single_calls_with_and_without_deep_tail_rows():
     np.testing.assert_array_equal(jax.jit(jax.vmap(jax.vmap(_quantile)))(rows[:, None]), single[:, None])
     pick = jnp.array([0, 3])  # no row in the deep tail: Newton skipped
     np.testing.assert_array_equal(jax.vmap(_quantile)(rows[pick]), single[pick])
+
+
+def test_sampling_stays_differentiable_also_under_vmap():
+    """The quantile's custom batching rule keeps its gradient (Phi / phi), checked against
+    central differences above and in the deep tail, and batched gradients equal single ones."""
+    from guided_jax.decode.truncated import _quantile, truncated_from_uniform
+
+    log_p = jnp.array([-0.2, -1.0, -5.0, -29.0, -45.0, -300.0])
+    grad = jax.vmap(jax.grad(_quantile))(log_p)
+    h = 1e-2 * jnp.maximum(1.0, jnp.abs(log_p))
+    numeric = (jax.vmap(_quantile)(log_p + h) - jax.vmap(_quantile)(log_p - h)) / (2 * h)
+    np.testing.assert_allclose(grad, numeric, rtol=2e-3)
+    np.testing.assert_array_equal(jax.grad(lambda x: _quantile(x).sum())(log_p), grad)
+
+    def sample(mean):  # one reparameterised draw in [mean - 1, mean + 1]
+        return truncated_from_uniform(jnp.float32(0.3), mean - 1.0, mean + 1.0)
+
+    means = jnp.array([0.2, -3.0, 2.5])
+    np.testing.assert_allclose(jax.vmap(jax.grad(sample))(means), [jax.grad(sample)(m) for m in means], rtol=1e-6)

@@ -36,7 +36,7 @@ def _tail_quantile(log_p: Float[Array, "..."]) -> Float[Array, "..."]:
     return x
 
 
-@jax.custom_batching.custom_vmap
+@jax.custom_jvp
 def _quantile(log_p: Float[Array, "..."]) -> Float[Array, "..."]:
     """x with log Phi(x) = log_p (any log_p <= 0), to float32 accuracy.
 
@@ -46,16 +46,29 @@ def _quantile(log_p: Float[Array, "..."]) -> Float[Array, "..."]:
     the usual case of bounds that are inactive or near the mean. Under ``jax.vmap`` too the
     cond is over the whole batched array (``_quantile_batched``): vmap's own rule would make it
     a select that always runs Newton (measured: vmapped beam-25 generate 2.6x slower on CPU).
+    Differentiable: dx/dlog_p = Phi(x) / phi(x) (a custom batching rule alone has no autodiff).
     """
+    return _quantile_any_tail(log_p)
+
+
+@_quantile.defjvp
+def _quantile_jvp(primals, tangents):
+    (log_p,), (d_log_p,) = primals, tangents
+    x = _quantile(log_p)
+    return x, d_log_p * jnp.exp(log_p + 0.5 * x**2 + _HALF_LOG_2PI)  # Phi(x) / phi(x), in logs
+
+
+@jax.custom_batching.custom_vmap
+def _quantile_any_tail(log_p):
     direct = ndtri(jnp.exp(jnp.maximum(log_p, _DEEP_TAIL)))
     tail = log_p <= _DEEP_TAIL
     newton = lambda x: jnp.where(tail, _tail_quantile(jnp.minimum(log_p, _DEEP_TAIL)), x)  # noqa: E731
     return jax.lax.cond(tail.any(), newton, lambda x: x, direct)
 
 
-@_quantile.def_vmap
+@_quantile_any_tail.def_vmap
 def _quantile_batched(axis_size, in_batched, log_p):
-    return _quantile(log_p), in_batched[0]  # elementwise: the batch is just more elements
+    return _quantile_any_tail(log_p), in_batched[0]  # elementwise: the batch is just more elements
 
 
 def truncated_from_uniform(
