@@ -16,7 +16,6 @@ over ``--batch`` goals. Median of ``--repeat`` timed calls after a compiling war
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import platform
@@ -25,9 +24,10 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from decode_problem import batch_of_goals, decode_problem  # benchmarks/ is on sys.path when run as a script
 
 from guided_jax.decode import Constraints, StreamStepper, generate, mean_path, stream_init, stream_step
-from guided_jax.model import attention, init_model, named_config
+from guided_jax.model import attention
 from guided_jax.model.config import CONFIGS
 from guided_jax.train.evaluate import greedy_decode
 
@@ -59,13 +59,8 @@ def main() -> None:
     if args.sync_dispatch:
         jax.config.update("jax_cpu_enable_async_dispatch", False)
 
-    config = named_config(args.config, 3)
-    if args.width:
-        config = dataclasses.replace(config, embed_dim=args.width)
-    model = init_model(config, space="ee", robot="panda", key=jax.random.key(0))
-    start, goal, H = jnp.array([0.3, -0.2, 0.5]), jnp.array([0.5, 0.3, 0.4]), 64
-    obstacles = Constraints.create(3, obstacle_centers=[[0.4, 0.0, 0.45], [0.45, 0.2, 0.4], [0.35, -0.1, 0.5]],
-                                   obstacle_radii=0.05)  # fmt: skip
+    model, start, goal, obstacles = decode_problem(args.config, args.width)
+    H = 64
     plain = Constraints.create(3, obstacle_centers=None)
     rows = []
 
@@ -121,8 +116,7 @@ def main() -> None:
     record("mean path T=64, naive full recompute", t_naive, speedup=t_naive / t_cached)
     print(f"KV cache speed-up over recomputation: {t_naive / t_cached:.1f}x")
     if args.batch:
-        keys = jax.random.split(jax.random.key(3), args.batch)
-        goals = goal + 0.1 * jax.random.normal(jax.random.key(4), (args.batch, 3))
+        keys, goals = batch_of_goals(goal, args.batch)
         run = jax.jit(jax.vmap(lambda k, gl: generate(model, start, gl, obstacles, key=k, beam_size=25,
                                                       horizon=H).trajectory))  # fmt: skip
         ms = _median_ms(lambda: run(keys, goals), 3)
@@ -131,7 +125,7 @@ def main() -> None:
     machine = f"{platform.node()} {platform.machine()}, {os.cpu_count()} cores, {jax.devices()[0]}"
     os.makedirs(os.path.dirname(args.json) or ".", exist_ok=True)
     with open(args.json, "w") as f:
-        json.dump({"machine": machine, "jax": jax.__version__, "config": args.config, "width": config.embed_dim,
+        json.dump({"machine": machine, "jax": jax.__version__, "config": args.config, "width": model.config.embed_dim,
                    "rows": rows}, f, indent=1)  # fmt: skip
     print(f"machine: {machine}; wrote {args.json}")
 

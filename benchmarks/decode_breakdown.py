@@ -14,16 +14,15 @@ untrained weights (speed does not depend on them), beam 25 with 3 sphere obstacl
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from decode_problem import batch_of_goals, decode_problem  # benchmarks/ is on sys.path when run as a script
 
 import guided_jax.decode.beam as beam
-from guided_jax.decode import Constraints, generate
-from guided_jax.model import init_model, named_config
+from guided_jax.decode import generate
 
 VARIANTS = ("base", "no-gather", "no-decode", "no-score")
 
@@ -55,18 +54,13 @@ def main() -> None:
     if args.sync_dispatch:
         jax.config.update("jax_cpu_enable_async_dispatch", False)
     _remove(args.variant)
-    config = dataclasses.replace(named_config("compact", 3), embed_dim=args.width)
-    model = init_model(config, space="ee", robot="panda", key=jax.random.key(0))
-    start, goal = jnp.array([0.3, -0.2, 0.5]), jnp.array([0.5, 0.3, 0.4])
-    cons = Constraints.create(3, obstacle_centers=[[0.4, 0.0, 0.45], [0.45, 0.2, 0.4], [0.35, -0.1, 0.5]],
-                              obstacle_radii=0.05)  # fmt: skip
+    model, start, goal, cons = decode_problem(width=args.width)
 
     def one(key, goal):
         return generate(model, start, goal, cons, key=key, beam_size=25).trajectory
 
     if args.batch:
-        keys = jax.random.split(jax.random.key(3), args.batch)
-        goals = goal + 0.1 * jax.random.normal(jax.random.key(4), (args.batch, 3))
+        keys, goals = batch_of_goals(goal, args.batch)
         run = jax.jit(jax.vmap(one))
         call = lambda: run(keys, goals)  # noqa: E731
     else:

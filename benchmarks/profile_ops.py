@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import dataclasses
 import glob
 import json
 import os
@@ -29,13 +28,13 @@ import time
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 import optax
 
 sys.path.insert(0, os.path.dirname(__file__))
-from train import make_step  # noqa: E402  (benchmarks/ is not a package)
+from decode_problem import batch_of_goals, decode_problem  # noqa: E402  (benchmarks/ is not a package)
+from train import make_step  # noqa: E402
 
-from guided_jax.model import CVAE, attention, init_model, named_config  # noqa: E402
+from guided_jax.model import CVAE, attention, named_config  # noqa: E402
 
 
 def train_call(args):
@@ -61,24 +60,11 @@ def train_call(args):
     return call, step.lower(ours, opt_state, x, key)
 
 
-def _problem(width: int):
-    """The decoding benchmarks' problem: an untrained compact model of ``width``, start, goal, 3 spheres."""
-    from guided_jax.decode import Constraints
-
-    config = dataclasses.replace(named_config("compact", 3), embed_dim=width)
-    model = init_model(config, space="ee", robot="panda", key=jax.random.key(0))
-    start, goal = jnp.array([0.3, -0.2, 0.5]), jnp.array([0.5, 0.3, 0.4])
-    cons = Constraints.create(3, obstacle_centers=[[0.4, 0.0, 0.45], [0.45, 0.2, 0.4], [0.35, -0.1, 0.5]],
-                              obstacle_radii=0.05)  # fmt: skip
-    return model, start, goal, cons
-
-
 def decode_call(args):
     from guided_jax.decode import generate
 
-    model, start, goal, cons = _problem(args.width)
-    keys = jax.random.split(jax.random.key(3), max(args.batch, 1))
-    goals = goal + 0.1 * jax.random.normal(jax.random.key(4), (max(args.batch, 1), 3))
+    model, start, goal, cons = decode_problem(width=args.width)
+    keys, goals = batch_of_goals(goal, max(args.batch, 1))
     one = lambda k, g: generate(model, start, g, cons, key=k, beam_size=args.beams).trajectory  # noqa: E731
     run = jax.jit(jax.vmap(one)) if args.batch else jax.jit(lambda k, g: one(k[0], g[0]))
     return (lambda: run(keys, goals)), run.lower(keys, goals)
@@ -87,7 +73,7 @@ def decode_call(args):
 def stream_call(args):
     from guided_jax.decode import StreamStepper, stream_init
 
-    model, start, goal, cons = _problem(args.width)
+    model, start, goal, cons = decode_problem(width=args.width)
     stepper = StreamStepper(model)
     fresh = lambda: stream_init(model, start, goal, key=jax.random.key(1), beam_size=args.beams)  # noqa: E731
     holder = {"state": fresh(), "ticks": 0}
