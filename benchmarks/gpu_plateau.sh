@@ -15,18 +15,8 @@ form=${4:-plain}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 python3 experiments/pretrained.py data panda-ee --backend mujoco --quiet 2>&1 | tail -1
-FUSED=$([ "$form" = fused ] && echo 1 || echo 0) STEPS=$steps MINUTES=$minutes python3 - <<'PY'
-import os
-import runpy
-import sys
-
-import guided_jax.model.attention as attention
-
-attention.FUSED_KERNEL = os.environ["FUSED"] == "1"
-sys.argv = ["experiments/pretrained.py", "train", "panda-ee", "--suffix", "paper-plateau", "--set", 'config="paper"',
-            "--set", "embed_dim=16", "--set", "learning_rate=5e-4", "--set", 'lr_schedule="cosine"',
-            "--set", "input_noise=0", "--steps", os.environ["STEPS"], "--eval-every", "500",
-            "--max-minutes", os.environ["MINUTES"], "--quiet", "--runs", "runs_gpu"]
-runpy.run_path("experiments/pretrained.py", run_name="__main__")
-PY
+fused=$([ "$form" = fused ] && echo --fused-attention || true)
+python3 experiments/pretrained.py train panda-ee --suffix paper-plateau --set config='"paper"' --set embed_dim=16 \
+  --set learning_rate=5e-4 --set lr_schedule='"cosine"' --set input_noise=0 --steps "$steps" --eval-every 500 \
+  --max-minutes "$minutes" --quiet --runs runs_gpu $fused
 cp runs_gpu/panda-ee-paper-plateau/log.jsonl "$out/plateau_log.jsonl"

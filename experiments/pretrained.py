@@ -271,9 +271,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", action="append", default=[], help="override a recipe/model field: key=json")
     parser.add_argument("--suffix", default="", help="run folder runs/<name>-<suffix> (for variants)")
     parser.add_argument("--quiet", action="store_true")
+    parser.add_argument("--fused-attention", action="store_true",
+                        help="train with the Pallas attention kernel (model/fused_attention.py; for GPUs)")  # fmt: skip
     args = parser.parse_args(argv)
     global BACKEND
     BACKEND = args.backend
+    if args.fused_attention:
+        from guided_jax.model import attention
+
+        attention.FUSED_KERNEL = True  # read when the training step is traced
     names = list(RECIPES) if "all" in args.names else args.names
     for name in names:
         {"data": data, "train": train, "install": install, "card": card}[args.action](name, args)
