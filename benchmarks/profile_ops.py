@@ -32,9 +32,9 @@ import optax
 
 sys.path.insert(0, os.path.dirname(__file__))
 from decode_problem import batch_of_goals, decode_problem  # noqa: E402  (benchmarks/ is not a package)
-from train import make_step  # noqa: E402
+from train import add_attention_options, apply_attention_options, make_step  # noqa: E402
 
-from guided_jax.model import CVAE, attention, named_config  # noqa: E402
+from guided_jax.model import CVAE, named_config  # noqa: E402
 
 
 def train_call(args):
@@ -132,15 +132,10 @@ def main() -> None:
     parser.add_argument("--beams", type=int, default=25)
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--top", type=int, default=40)
-    parser.add_argument("--manual-backward", choices=["auto", "on", "off"], default="auto")
-    parser.add_argument("--causal-block", type=int, default=None)
-    parser.add_argument("--fused-kernel", choices=["auto", "on", "off"], default="off")
+    add_attention_options(parser)
     parser.add_argument("--out", default="benchmarks/out/profile")
     args = parser.parse_args()
-    attention.MANUAL_BACKWARD = {"auto": None, "on": True, "off": False}[args.manual_backward]
-    attention.FUSED_KERNEL = {"auto": None, "on": True, "off": False}[args.fused_kernel]
-    if args.causal_block is not None:
-        attention.CAUSAL_BLOCK = args.causal_block
+    apply_attention_options(parser, args)
     os.makedirs(args.out, exist_ok=True)
 
     call, lowered = {"train": train_call, "decode": decode_call, "stream": stream_call}[args.what](args)

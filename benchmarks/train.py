@@ -63,6 +63,34 @@ def cast(tree, dtype):
     return jax.tree.map(lambda a: a.astype(dtype) if eqx.is_inexact_array(a) else a, tree)
 
 
+def add_attention_options(parser: argparse.ArgumentParser) -> None:
+    """--causal-block, --manual-backward, --fused-kernel: how our attention runs (attention.py's switches)."""
+    parser.add_argument(
+        "--causal-block",
+        type=int,
+        default=None,
+        help="queries per block of our causal attention (default: by backend; 64: one block)",
+    )
+    parser.add_argument(
+        "--manual-backward",
+        choices=["auto", "on", "off"],
+        default="auto",
+        help="our attention's hand-written backward (auto: on CPU only)",
+    )
+    parser.add_argument("--fused-kernel", choices=["auto", "on", "off"], default="off",
+                        help="our attention as one Pallas kernel per head (auto: on GPUs)")  # fmt: skip
+
+
+def apply_attention_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Set attention.py's switches from :func:`add_attention_options`' arguments (read when traced)."""
+    if args.causal_block is not None:
+        if args.causal_block < 1:
+            parser.error("--causal-block must be positive")
+        attention.CAUSAL_BLOCK = args.causal_block
+    choice = {"auto": None, "on": True, "off": False}
+    attention.MANUAL_BACKWARD, attention.FUSED_KERNEL = choice[args.manual_backward], choice[args.fused_kernel]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="paper", choices=["paper", "wide", "tiny"])
@@ -72,26 +100,12 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20, help=f"timed steps, after {WARMUP} warm-up steps")
     parser.add_argument("--dtype", default="float32", choices=["float32"])
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument(
-        "--causal-block",
-        type=int,
-        default=None,
-        help="queries per block of our causal attention (default: by backend; 64: one block)",
-    )
-    parser.add_argument("--manual-backward", choices=["auto", "on", "off"], default="auto",
-                        help="our attention's hand-written backward (auto: on CPU only)")  # fmt: skip
-    parser.add_argument("--fused-kernel", choices=["auto", "on", "off"], default="off",
-                        help="our attention as one Pallas kernel per head (auto: on GPUs)")  # fmt: skip
+    add_attention_options(parser)
     parser.add_argument("--json", default="benchmarks/out/train.json")
     args = parser.parse_args()
     if args.steps < 1 or args.batch < 1:
         parser.error("--steps and --batch must be positive")
-    if args.causal_block is not None:
-        if args.causal_block < 1:
-            parser.error("--causal-block must be positive")
-        attention.CAUSAL_BLOCK = args.causal_block  # read when the step is traced
-    attention.MANUAL_BACKWARD = {"auto": None, "on": True, "off": False}[args.manual_backward]
-    attention.FUSED_KERNEL = {"auto": None, "on": True, "off": False}[args.fused_kernel]
+    apply_attention_options(parser, args)
 
     config = named_config(args.config, args.data_dim)
     if not 3 <= args.horizon <= config.max_horizon:
