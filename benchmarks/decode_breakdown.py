@@ -32,15 +32,16 @@ def _remove(variant: str) -> None:
         decode = beam.decode_beams
         beam.decode_beams = lambda decoder, cache, tokens, parent=None: decode(decoder, cache, tokens)
     elif variant == "no-decode":
-        beam.decode_beams = lambda decoder, cache, tokens: (cache, tokens, jnp.full_like(tokens, 0.1))
+        beam.decode_beams = lambda decoder, cache, tokens, parent=None: (cache, tokens, jnp.full_like(tokens, 0.1))
     elif variant == "no-score":
 
-        def draws_only(u, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics, **_):
+        def draws_only(u, predictive, mean, std, x_t, score, j, cons, norm, kinematics, **_):
             cand = mean[:, None] + std[:, None] * (u - 0.5)
             logp = -jnp.square(u - 0.5).sum(-1)
             return cand, jnp.ones(u.shape[:2], bool), logp, score[:, None] + logp
 
-        beam.score_draws = draws_only
+        beam.beam_predictive = lambda *args, **kwargs: None  # nothing to carry between steps
+        beam.score_predictive = draws_only
 
 
 def main() -> None:

@@ -279,6 +279,39 @@ def test_beam_scores_are_monotone_in_the_penalty(model):
         np.testing.assert_array_equal(heavier[outside], lighter[outside])
 
 
+def test_carried_intervals_draw_what_per_candidate_intervals_draw(model):
+    """Beam search draws from per-beam intervals at both widths (``BeamPredictive``, carried
+    between steps); streaming and CBS from each candidate's own interval: the same draws."""
+    from guided_jax.decode.beam import beam_predictive, score_draws, score_predictive
+    from guided_jax.decode.cache import decode_beams, init_cache, tile_beams
+    from guided_jax.decode.generate import _normalised, latent
+    from guided_jax.decode.truncated import uniform
+
+    m, data = model
+    norm, B, R = m.normalizer, 4, 9
+    start, goal = jnp.asarray(data.ee[0, 0]), jnp.asarray(data.ee[0, -1])
+    s, g = norm.encode(start), norm.encode(goal)
+    z = latent(m, start, goal, jax.random.key(0), jnp.zeros((H, 3)), H, False)
+    cache, mean, std = init_cache(m.cvae.decoder, z, s, g, H, H)
+    x_t = s + 0.05 * jax.random.normal(jax.random.key(1), (B, 3))
+    cache, mean, std = decode_beams(m.cvae.decoder, tile_beams(cache, B), x_t)  # 4 beams, different predictives
+    # a sphere on the beams' way (some beams widen their odd candidates) and a velocity bound
+    # that cuts into the predictive, about one standard deviation of it each side
+    ahead = norm.decode(mean[0])
+    cons = Constraints.create(3, velocity=(-0.5, 0.5), obstacle_centers=[np.asarray(ahead)], obstacle_radii=0.05)
+    ncons = _normalised(cons, norm.mean, norm.scale)
+    u = uniform(jax.random.key(2), (B, R, 3))
+    args = (mean, std, x_t, jnp.broadcast_to(s, (B, 3)))
+    common = dict(goal=g, horizon=H)
+    carried = beam_predictive(*args, 2, ncons, cons, norm, 2.0, None, candidates=R, **common)
+    assert carried.wide.any() and not carried.wide.all()
+    assert np.isfinite(np.asarray(carried.intervals.a)).any()
+    one = jax.jit(lambda: score_predictive(u, carried, mean, std, x_t, jnp.zeros(B), 2, cons, norm, None, **common))()
+    other = jax.jit(lambda: score_draws(u, *args, jnp.zeros(B), 2, ncons, cons, norm, 2.0, None, **common))()
+    for a, b in zip(one, other, strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+
+
 def _segment_distance(a, b, c):
     """Distance from ``c`` to each segment ``a -> b`` (broadcasting rows)."""
     ab = b - a

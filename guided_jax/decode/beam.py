@@ -16,14 +16,26 @@ what plain sampling draws with the same key (tested).
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, Bool
 
 from guided_jax.decode.cache import decode_beams, init_cache, tile_beams
 from guided_jax.decode.constraints import Constraints
-from guided_jax.decode.generate import GenerateResult, _end_effector, _guided, _guided_draw, _normalised, _satisfaction
-from guided_jax.decode.truncated import uniform
+from guided_jax.decode.generate import (
+    GenerateResult,
+    Guided,
+    _end_effector,
+    _guided,
+    _guided_draw,
+    _guided_quantile,
+    _guided_truncation,
+    _normalised,
+    _satisfaction,
+)
+from guided_jax.decode.truncated import Truncation, uniform
 from guided_jax.model.attention import input_major
 from guided_jax.model.trained import TrajectoryModel
 from guided_jax.train.losses import gaussian_nll
@@ -48,10 +60,10 @@ NEAR_MARGIN = 0.65  # 1.5 radii grown by the 10 % SEARCH_MARGIN, as measured
 
 
 def step_draws(key, beams: int, candidates: int, d: int):
-    """The draws (beams, candidates, d) of one beam-search step from its key: drawn for every
-    step before the scan, where one batched threefry costs far less than one per step."""
-    keys = key[None, None] if beams * candidates == 1 else jax.random.split(key, beams * candidates)
-    return candidate_draws(keys.reshape(beams, candidates), d)
+    """The draws (beams, candidates, d) of one beam-search step from its key, as one array of
+    one threefry call (a key per candidate cost twice the bits: 5 of the 30 ms of a beam-25
+    generate); with one beam and one candidate, exactly plain sampling's ``uniform(key, (d,))``."""
+    return uniform(key, (beams, candidates, d))
 
 
 def score_candidates(keys, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics, *, goal,
@@ -68,46 +80,94 @@ def score_candidates(keys, mean, std, x_t, x_prev, score, j, ncons, cons, norm, 
                        horizon=horizon)  # fmt: skip
 
 
-def score_draws(u, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics, *, goal, horizon):
-    """:func:`score_candidates` from the candidates' uniform draws ``u`` (B, R, d)."""
+class BeamPredictive(NamedTuple):
+    """What the candidates of B beams are drawn from at one step: each beam's guided
+    predictive (B, d) fields, which candidates take the widened one (B, R), and the
+    truncation intervals of both widths (B, 2, d). Computed once per beam and step; beam
+    search carries it from the step that decodes the beams to the step that draws from them,
+    since XLA CPU fused these intervals into the per-candidate draw, recomputing their
+    ``log_ndtr`` for each of the R candidates (``optimization_barrier`` did not stop it)."""
+
+    guided: Guided
+    wide: Bool[Array, "B R"]
+    intervals: Truncation | None  # None: computed per candidate (a caller that cannot carry them)
+
+
+def _end_effector_of(x, norm, kinematics):  # x (d,) normalised -> (3,) end-effector position (m)
+    return _end_effector(norm.decode(x)[None], kinematics)[0]
+
+
+def _step_after(x, x_t, j, goal, horizon):  # (..., d): where the step after sample x leads (normalised)
+    ahead = jnp.clip(horizon - 2 - j, 0, OBSTACLE_LOOKAHEAD)
+    return jnp.where(j >= horizon - 2, goal, x + ahead * (x - x_t))
+
+
+def beam_predictive(mean, std, x_t, x_prev, j, ncons, cons, norm, temperature, kinematics, *, goal, horizon,
+                    candidates: int, intervals: bool = True) -> BeamPredictive:  # fmt: skip
+    """:class:`BeamPredictive` of sample ``j`` for beams with predictive ``mean``/``std`` and
+    last samples ``x_t``/``x_prev`` (B, d), ``candidates`` (R) each; without ``intervals``, the
+    draw computes each candidate's interval itself (one fused pass: what a caller that draws
+    in the same step had best do, since XLA would fuse the per-beam ones in and recompute them
+    at both widths for every candidate)."""
 
     def guided(mean, std, x_t, x_prev):
         return _guided(mean, std, x_t, x_prev, j, ncons, norm.scale, temperature, goal, horizon)
 
-    def end_effector(x):  # x (d,) normalised -> (3,) end-effector position (m)
-        return _end_effector(norm.decode(x)[None], kinematics)[0]
-
     g = jax.vmap(guided)(mean, std, x_t, x_prev)  # per beam (B, d): shared by its R candidates
-    ahead = jnp.clip(horizon - 2 - j, 0, OBSTACLE_LOOKAHEAD)
-    last = j >= horizon - 2
     obstacles = cons.obstacles
-    any_obstacle = obstacles.active.any()  # without one, the obstacle terms below are skipped
+    end_effector = jax.vmap(lambda x: _end_effector_of(x, norm, kinematics))
 
-    def step_after(x, x_t):  # (..., d): where the step after sample x leads (normalised)
-        return jnp.where(last, goal, x + ahead * (x - x_t))
-
-    def widening():  # (B, R): odd candidates of beams whose predicted step nears a sphere
-        ee_t, ee_mean = jax.vmap(end_effector)(x_t), jax.vmap(end_effector)(g.mean)
-        ee_after = jax.vmap(end_effector)(step_after(g.mean, x_t))
+    def widened():  # (B, R): odd candidates of beams whose predicted step nears a sphere
+        ee_t, ee_mean = end_effector(x_t), end_effector(g.mean)
+        ee_after = end_effector(_step_after(g.mean, x_t, j, goal, horizon))
         grow = 1 + NEAR_MARGIN
         near = obstacles.near(ee_mean, ee_t, grow) | obstacles.near(ee_after, ee_mean, grow)  # (B,)
-        odd = jnp.arange(u.shape[1]) % 2 == 1
-        return jnp.where(near[:, None] & odd[None], EXPLORE_NEAR_OBSTACLES, 1.0)
+        odd = jnp.arange(candidates) % 2 == 1
+        return near[:, None] & odd[None]
+
+    wide = jax.lax.cond(obstacles.active.any(), widened, lambda: jnp.zeros((mean.shape[0], candidates), bool))
+    return BeamPredictive(g, wide, _guided_truncation(_both_widths(g)) if intervals else None)
+
+
+def _both_widths(g: Guided) -> Guided:
+    """Per-beam ``g`` (B, d) at both widths: std (B, 2, d), the other fields (B, 1, d)."""
+    both = jax.tree.map(lambda a: a[:, None], g)
+    return both._replace(std=both.std * jnp.array([1.0, EXPLORE_NEAR_OBSTACLES], g.std.dtype)[:, None])
+
+
+def score_predictive(u, predictive: BeamPredictive, mean, std, x_t, score, j, cons, norm, kinematics, *, goal,
+                     horizon):  # fmt: skip
+    """:func:`score_draws` from the step's :func:`beam_predictive`."""
+    g, wide = predictive.guided, predictive.wide
+    if predictive.intervals is None:
+        per_candidate = jax.tree.map(lambda a: a[:, None], g)
+        widen = jnp.where(wide, EXPLORE_NEAR_OBSTACLES, 1.0)[..., None]
+        cand = _guided_draw(u, per_candidate._replace(std=per_candidate.std * widen))  # all B x R at once: no vmap
+    else:
+        pick = lambda a: jnp.where(wide[..., None], a[:, 1:2], a[:, 0:1])  # noqa: E731  (B, 2, d) -> (B, R, d)
+        both = _both_widths(g)
+        cand = _guided_quantile(u, both._replace(std=pick(both.std)), jax.tree.map(pick, predictive.intervals))
+    obstacles = cons.obstacles
+    end_effector = lambda x: _end_effector_of(x, norm, kinematics)  # noqa: E731
 
     def penalty(cand):  # (B, R): the candidate's swept step and the step after it
         ee_t, ee_cand = jax.vmap(end_effector)(x_t), jax.vmap(jax.vmap(end_effector))(cand)
-        after = jax.vmap(jax.vmap(end_effector))(step_after(cand, x_t[:, None]))
+        after = jax.vmap(jax.vmap(end_effector))(_step_after(cand, x_t[:, None], j, goal, horizon))
         return obstacles.penalty(ee_cand, ee_t[:, None]) + obstacles.penalty(after, ee_cand)
 
-    ones, zeros = jnp.ones(u.shape[:2], u.dtype), jnp.zeros(u.shape[:2], u.dtype)
-    widen = jax.lax.cond(any_obstacle, widening, lambda: ones)
-    per_candidate = jax.tree.map(lambda a: a[:, None], g)
-    per_candidate = per_candidate._replace(std=per_candidate.std * widen[..., None])
-    cand = _guided_draw(u, per_candidate)  # all B x R at once: no vmap
+    zeros = jnp.zeros(u.shape[:2], u.dtype)
     ok = jnp.broadcast_to(g.feasible[:, None], u.shape[:2])
     cand_logp = -gaussian_nll(cand, mean[:, None], std[:, None]).sum(-1)
-    penalty = jax.lax.cond(any_obstacle, penalty, lambda _: zeros, cand)
+    penalty = jax.lax.cond(obstacles.active.any(), penalty, lambda _: zeros, cand)
     return cand, ok, cand_logp, score[:, None] + cand_logp - penalty
+
+
+def score_draws(u, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics, *, goal, horizon):
+    """:func:`score_candidates` from the candidates' uniform draws ``u`` (B, R, d)."""
+    predictive = beam_predictive(mean, std, x_t, x_prev, j, ncons, cons, norm, temperature, kinematics, goal=goal,
+                                 horizon=horizon, candidates=u.shape[1], intervals=False)  # fmt: skip
+    return score_predictive(u, predictive, mean, std, x_t, score, j, cons, norm, kinematics, goal=goal,
+                            horizon=horizon)  # fmt: skip
 
 
 @functools.partial(jax.jit, static_argnames=("horizon", "beams"))
@@ -126,11 +186,15 @@ def beam_generate(
     body = jnp.zeros((S, horizon - 2, s.shape[0]))
     feasible = jnp.ones(S, bool)
 
+    def predictive(mean, std, x_t, x_prev, j):
+        return beam_predictive(mean, std, x_t, x_prev, j, ncons, cons, norm, temperature, kinematics, goal=g,
+                               horizon=horizon, candidates=S)  # fmt: skip
+
     def step(state, inputs):
-        cache, mean, std, x_t, x_prev, score, logp, body, feasible = state
+        cache, mean, std, x_t, x_prev, pred, score, logp, body, feasible = state
         j, u = inputs
-        cand, cand_ok, cand_logp, total = score_draws(
-            u, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics, goal=g, horizon=horizon
+        cand, cand_ok, cand_logp, total = score_predictive(
+            u, pred, mean, std, x_t, score, j, cons, norm, kinematics, goal=g, horizon=horizon
         )  # (S, S, d), (S, S), (S, S), (S, S)
         first = (j == 1) & (jnp.arange(S) > 0)  # all beams start equal: only beam 0 proposes
         total = jnp.where(first[:, None], NEG, total).reshape(-1)
@@ -141,12 +205,14 @@ def beam_generate(
         logp = logp[parent] + cand_logp.reshape(-1)[index]
         feasible = feasible[parent] & cand_ok.reshape(-1)[index]
         cache, mean, std = decode_beams(decoder, cache, x, parent)  # the parents' caches gathered in
-        return (cache, mean, std, x, x_t[parent], top_score, logp, body, feasible), None
+        x_prev = x_t[parent]
+        pred = predictive(mean, std, x, x_prev, j + 1)  # the next step's (carried: see BeamPredictive)
+        return (cache, mean, std, x, x_prev, pred, top_score, logp, body, feasible), None
 
     steps = jnp.arange(1, horizon - 1)
     draws = jax.vmap(lambda k: step_draws(k, S, S, s.shape[0]))(jax.random.split(key, horizon - 2))
-    state = (cache, mean, std, x_t, x_prev, score, logp, body, feasible)
-    (_, _, _, _, _, score, logp, body, feasible), _ = jax.lax.scan(step, state, (steps, draws))
+    state = (cache, mean, std, x_t, x_prev, predictive(mean, std, x_t, x_prev, 1), score, logp, body, feasible)
+    (*_, score, logp, body, feasible), _ = jax.lax.scan(step, state, (steps, draws))
     best = jnp.argmax(score)
     traj = norm.decode(jnp.concatenate([s[None], body[best], g[None]]))
     sat = _satisfaction(traj, cons, kinematics)._replace(feasible=feasible[best])

@@ -22,7 +22,7 @@ from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from guided_jax.decode.cache import decode_step, init_cache
 from guided_jax.decode.constraints import Box, Constraints, as_constraints, nearest_on_segment
-from guided_jax.decode.truncated import truncated_from_uniform, uniform
+from guided_jax.decode.truncated import Truncation, truncated_quantile, truncation, uniform
 from guided_jax.model.attention import input_major
 from guided_jax.model.trained import TrajectoryModel
 from guided_jax.train.losses import gaussian_nll
@@ -148,9 +148,20 @@ def _guided(mean, std, x_t, x_prev, j, cons: Constraints, scale, temperature, go
 def _guided_draw(u: Float[Array, "... d"], g: Guided) -> Float[Array, "... d"]:
     """Samples of the guided predictive ``g`` ((d,) fields, or any shape broadcasting with
     ``u``) from uniform draws ``u`` (``truncated.uniform``): one array, no vmap needed."""
+    return _guided_quantile(u, g, _guided_truncation(g))
+
+
+def _guided_truncation(g: Guided) -> Truncation:
+    """The standardised interval of ``g`` (per element of its fields' shape)."""
     safe_std = jnp.where(g.std > 0, g.std, 1.0)
-    z = truncated_from_uniform(u, (g.lower - g.mean) / safe_std, (g.upper - g.mean) / safe_std)
-    x = jnp.where(g.std > 0, g.mean + safe_std * z, jnp.clip(g.mean, g.lower, g.upper))
+    return truncation((g.lower - g.mean) / safe_std, (g.upper - g.mean) / safe_std)
+
+
+def _guided_quantile(u: Float[Array, "... d"], g: Guided, t: Truncation) -> Float[Array, "... d"]:
+    """:func:`_guided_draw` at ``u`` given ``t = _guided_truncation(g)`` (broadcasting: draws
+    from few predictives share their intervals' work)."""
+    safe_std = jnp.where(g.std > 0, g.std, 1.0)
+    x = jnp.where(g.std > 0, g.mean + safe_std * truncated_quantile(u, t), jnp.clip(g.mean, g.lower, g.upper))
     return jnp.where(g.lower == g.upper, g.lower, x)
 
 

@@ -13,11 +13,12 @@ can vmap only the key-to-uniform step and sample the whole batch as one array.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 from jax.scipy.special import log_ndtr, ndtri
-from jaxtyping import Array, Float, PRNGKeyArray
+from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 _NEWTON_STEPS = 6
@@ -71,19 +72,42 @@ def _quantile_batched(axis_size, in_batched, log_p):
     return _quantile_any_tail(log_p), in_batched[0]  # elementwise: the batch is just more elements
 
 
+class Truncation(NamedTuple):
+    """An interval ``[lower, upper]`` of N(0, 1), oriented towards the accurate lower tail
+    (``flip``: the interval was mirrored), with ``log Phi`` of its oriented ends: the part of
+    a truncated draw that depends on the interval only, shared by every draw from it."""
+
+    flip: Bool[Array, "..."]
+    a: Float[Array, "..."]
+    b: Float[Array, "..."]
+    log_a: Float[Array, "..."]
+    log_b: Float[Array, "..."]
+
+
+def truncation(lower: Float[Array, "..."], upper: Float[Array, "..."]) -> Truncation:
+    """:class:`Truncation` of ``[lower, upper]`` (elementwise, broadcasting; lower < upper)."""
+    flip = (lower + upper) > 0  # orient each interval towards the accurate (lower) tail
+    a = jnp.where(flip, -upper, lower)
+    b = jnp.where(flip, -lower, upper)
+    return Truncation(flip, a, b, log_ndtr(a), log_ndtr(b))
+
+
+def truncated_quantile(u: Float[Array, "..."], t: Truncation) -> Float[Array, "..."]:
+    """The N(0, 1) quantile truncated to ``t``'s interval at ``u`` in (0, 1) (elementwise,
+    broadcasting ``u`` against ``t``'s fields: many draws from few intervals pay for the
+    intervals' ``log_ndtr`` once)."""
+    # p = Phi(b) * (u + (1 - u) * Phi(a) / Phi(b)), in logs
+    log_p = t.log_b + jnp.log(u + (1.0 - u) * jnp.exp(t.log_a - t.log_b))
+    x = jnp.clip(_quantile(log_p), t.a, t.b)
+    return jnp.where(t.flip, -x, x)
+
+
 def truncated_from_uniform(
     u: Float[Array, "..."], lower: Float[Array, "..."], upper: Float[Array, "..."]
 ) -> Float[Array, "..."]:
     """The N(0, 1) quantile truncated to ``[lower, upper]`` at ``u`` in (0, 1) (elementwise,
     broadcasting; lower < upper): samples when ``u`` is uniform."""
-    flip = (lower + upper) > 0  # orient each interval towards the accurate (lower) tail
-    a = jnp.where(flip, -upper, lower)
-    b = jnp.where(flip, -lower, upper)
-    log_a, log_b = log_ndtr(a), log_ndtr(b)
-    # p = Phi(b) * (u + (1 - u) * Phi(a) / Phi(b)), in logs
-    log_p = log_b + jnp.log(u + (1.0 - u) * jnp.exp(log_a - log_b))
-    x = jnp.clip(_quantile(log_p), a, b)
-    return jnp.where(flip, -x, x)
+    return truncated_quantile(u, truncation(lower, upper))
 
 
 def uniform(key: PRNGKeyArray, shape) -> Float[Array, "..."]:
