@@ -4,11 +4,13 @@
     python benchmarks/decode_breakdown.py --variant no-gather --batch 1024
 
 Variants (run each in its own process: the compiled program is cached per function): ``base``;
-``no-gather`` (the parents' caches are not gathered: every beam keeps its own); ``no-decode``
-(the decoder step is replaced by a constant-velocity guess, cache untouched); ``no-score``
-(candidates are drawn without truncation, via points or obstacle terms). The differences to
-``base`` bound each part's cost; the variants' trajectories are meaningless. Compact config,
-untrained weights (speed does not depend on them), beam 25 with 3 sphere obstacles, T = 64.
+``ancestry`` (the same search with the ancestry cache layout, ``cache.ANCESTRY_CACHE``: caches
+written in place and read through a per-beam ancestor table, meant for GPUs); ``no-gather``
+(the parents' caches are not gathered: every beam keeps its own); ``no-decode`` (the decoder
+step is replaced by a constant-velocity guess, cache untouched); ``no-score`` (candidates are
+drawn without truncation, via points or obstacle terms). The differences to ``base`` bound each
+part's cost; the removal variants' trajectories are meaningless. Compact config, untrained
+weights (speed does not depend on them), beam 25 with 3 sphere obstacles, T = 64.
 """
 
 from __future__ import annotations
@@ -24,11 +26,15 @@ from decode_problem import batch_of_goals, decode_problem  # benchmarks/ is on s
 import guided_jax.decode.beam as beam
 from guided_jax.decode import generate
 
-VARIANTS = ("base", "no-gather", "no-decode", "no-score")
+VARIANTS = ("base", "ancestry", "no-gather", "no-decode", "no-score")
 
 
 def _remove(variant: str) -> None:
-    if variant == "no-gather":
+    if variant == "ancestry":
+        import guided_jax.decode.cache as cache
+
+        cache.ANCESTRY_CACHE = True
+    elif variant == "no-gather":
         decode = beam.decode_beams
         beam.decode_beams = lambda decoder, cache, tokens, parent=None: decode(decoder, cache, tokens)
     elif variant == "no-decode":

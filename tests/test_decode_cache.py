@@ -61,11 +61,15 @@ def test_scanned_mean_path_equals_greedy_recomputation(variant):
     np.testing.assert_allclose(fast, greedy_decode(cvae, start, goal, z, 14), rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("num_latents", [1, 2])
-def test_beam_steps_equal_single_steps_of_each_beam(num_latents):
+@pytest.mark.parametrize("num_latents, ancestry", [(1, False), (2, False), (1, True)])
+def test_beam_steps_equal_single_steps_of_each_beam(num_latents, ancestry, monkeypatch):
     """decode_beams (a leading beam axis, one einsum for all beams) after select_beams equals
-    decode_step of each beam's own history; one beam keeps the unbatched cache."""
+    decode_step of each beam's own history, in both cache layouts (``ANCESTRY_CACHE``: keys
+    written in place, histories by index); one beam keeps the unbatched cache."""
+    from guided_jax.decode import cache as cache_module
     from guided_jax.decode.cache import decode_beams, select_beams, tile_beams
+
+    monkeypatch.setattr(cache_module, "ANCESTRY_CACHE", ancestry)
 
     config = dataclasses.replace(tiny_config(3), num_latents=num_latents, velocity_tokens=True)
     decoder = init_model(config, space="ee", robot="panda", key=jax.random.key(7)).cvae.decoder
@@ -75,6 +79,7 @@ def test_beam_steps_equal_single_steps_of_each_beam(num_latents):
     tokens = jax.random.normal(jax.random.key(9), (horizon - 2, beams, 3))
     parents = jnp.array([[0, 0, 0], [2, 0, 1], [1, 1, 2], [0, 2, 2], [2, 1, 0], [1, 0, 2]])
     batched = tile_beams(cache, beams)
+    assert (batched.ancestors is not None) == ancestry
     histories = [[] for _ in range(beams)]  # each beam's tokens since the start
     for step in range(horizon - 3):
         batched = select_beams(batched, parents[step])

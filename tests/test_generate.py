@@ -312,6 +312,40 @@ def test_carried_intervals_draw_what_per_candidate_intervals_draw(model):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("search", ["beam", "cbs"])
+def test_ancestry_cache_layout_generates_the_same_trajectories(model, search, monkeypatch):
+    """Beam search with the ancestry cache layout (``cache.ANCESTRY_CACHE``, meant for GPUs)
+    equals the default layout, one problem and vmapped over problems (float32 rounding)."""
+    from guided_jax.decode import cache as cache_module
+
+    m, data = model
+    start, goal = jnp.asarray(data.ee[0, 0]), jnp.asarray(data.ee[0, -1])
+    items = [gj.SphereObstacles(0.5 * (start + goal)[None], jnp.array([0.03]))]
+    if search == "cbs":
+        items.append(gj.ViaPoint(H // 2, 0.5 * (start + goal) + 0.02, 0.01))
+    cons = gj.Constraints.combine(3, items)
+    goals = goal + 0.02 * jax.random.normal(jax.random.key(5), (3, 3))
+    keys = jax.random.split(jax.random.key(6), 3)
+
+    def run():
+        one = generate(m, start, goal, cons, key=jax.random.key(4), beam_size=4, search=search, horizon=H)
+        many = jax.vmap(lambda k, g: generate(m, start, g, cons, key=k, beam_size=4, search=search, horizon=H))(
+            keys, goals
+        )
+        return one, many
+
+    default = run()
+    try:
+        monkeypatch.setattr(cache_module, "ANCESTRY_CACHE", True)
+        jax.clear_caches()  # the layout is read when the program is traced
+        ancestry = run()
+    finally:
+        monkeypatch.undo()
+        jax.clear_caches()
+    for a, b in zip(jax.tree.leaves(default), jax.tree.leaves(ancestry), strict=True):
+        np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), rtol=1e-4, atol=1e-5)
+
+
 def _segment_distance(a, b, c):
     """Distance from ``c`` to each segment ``a -> b`` (broadcasting rows)."""
     ab = b - a

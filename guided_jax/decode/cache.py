@@ -46,6 +46,23 @@ class DecoderCache(NamedTuple):
     previous: Float[Array, " d"]  # the last token written (for velocity features)
     goal: Float[Array, " d"]
     horizon: Int[Array, ""]
+    # beams in the ancestry layout (``ANCESTRY_CACHE``): keys/values are (S, B, H, dh) written in
+    # place, and beam b's position s is row ``ancestors[b, s]``; None otherwise
+    ancestors: Int[Array, "B S"] | None = None
+
+
+# Beam caches in the ancestry layout: each step writes the new tokens of all beams at their
+# position and gathers only the (B, S) ancestor table by parent; attention reads each beam's
+# keys and values through it (multiply-and-reduce that XLA GPU can fuse with the gather), so
+# no cache array is copied per step. The default layout gathers and copies every cache array
+# per step, ~1.7 GB per step at 1,024 problems x 25 beams (benchmarks/RESULTS.md). On this CPU
+# the ancestry layout is slower (row gathers; micro-benchmark 19-25 against 12-15 ms).
+# False: off; True: on; None: on GPUs. Read when beams are tiled (``tile_beams``).
+ANCESTRY_CACHE: bool | None = False
+
+
+def _ancestry() -> bool:
+    return jax.default_backend() == "gpu" if ANCESTRY_CACHE is None else ANCESTRY_CACHE
 
 
 def _residual(block: ResidualAttention, h, out):
@@ -62,6 +79,19 @@ def _self_attention(block: ResidualAttention, h, x, keys, values, p):
     scores = jnp.where(visible, jnp.einsum("...hd,...hds->...hs", q, keys), NEG_INF)  # (..., H, S)
     weights = jnp.exp(scores - scores.max(axis=-1, keepdims=True))
     mixed = jnp.einsum("...hs,...hds->...hd", weights, values) / weights.sum(axis=-1)[..., None]
+    return _residual(block, h, attention.out(mixed.reshape(h.shape)))
+
+
+def _self_attention_ancestry(block: ResidualAttention, h, x, keys, values, ancestors, p):
+    """:func:`_self_attention` of beams (B, D) onto ``keys``/``values`` (S, B, H, dh) in the
+    ancestry layout: beam b's position s is row ``ancestors[b, s]`` (B, S)."""
+    attention = block.attention
+    q = attention.query(x).reshape(*x.shape[:-1], attention.heads, -1) * (1.0 / math.sqrt(keys.shape[-1]))
+    position = jnp.arange(keys.shape[0])
+    own_keys = keys[position[None], ancestors]  # (B, S, H, dh): a gather XLA GPU fuses into the reduce
+    scores = jnp.where((position <= p)[None, :, None], (q[:, None] * own_keys).sum(-1), NEG_INF)  # (B, S, H)
+    weights = jnp.exp(scores - scores.max(axis=1, keepdims=True))
+    mixed = (weights[..., None] * values[position[None], ancestors]).sum(1) / weights.sum(axis=1)[..., None]
     return _residual(block, h, attention.out(mixed.reshape(h.shape)))
 
 
@@ -112,23 +142,34 @@ def _advance(decoder: Decoder, cache: DecoderCache, token, time, parent=None):
     features, velocity = _features(decoder, token, cache.previous, cache.goal, p)
     h = decoder.embed(features, time)
     keys, values = list(cache.keys), list(cache.values)
+    ancestors = cache.ancestors
+    if ancestors is not None:  # the parents' histories by index; the new tokens at their own rows
+        ancestors = ancestors if parent is None else ancestors[parent]
+        own = jnp.arange(ancestors.shape[0])[:, None]
+        ancestors = jnp.where(jnp.arange(ancestors.shape[1]) == p, own, ancestors)
     for i, layer in enumerate(decoder.layers):
         block = layer.self_attention
         x = block.norm(h) if block.pre_norm else h
         kv = block.attention.key_value(x).reshape(*x.shape[:-1], 2, block.attention.heads, -1)
-        if parent is None:
-            keys[i], values[i] = _write(keys[i], kv[..., 0, :, :], p), _write(values[i], kv[..., 1, :, :], p)
+        if ancestors is not None:
+            at = (p,) + (0,) * (keys[i].ndim - 1)
+            keys[i] = jax.lax.dynamic_update_slice(keys[i], kv[None, ..., 0, :, :], at)
+            values[i] = jax.lax.dynamic_update_slice(values[i], kv[None, ..., 1, :, :], at)
+            h = _self_attention_ancestry(block, h, x, keys[i], values[i], ancestors, p)
         else:
-            keys[i] = _gather_write(keys[i], parent, kv[..., 0, :, :], p)
-            values[i] = _gather_write(values[i], parent, kv[..., 1, :, :], p)
-        h = _self_attention(block, h, x, keys[i], values[i], p)
+            if parent is None:
+                keys[i], values[i] = _write(keys[i], kv[..., 0, :, :], p), _write(values[i], kv[..., 1, :, :], p)
+            else:
+                keys[i] = _gather_write(keys[i], parent, kv[..., 0, :, :], p)
+                values[i] = _gather_write(values[i], parent, kv[..., 1, :, :], p)
+            h = _self_attention(block, h, x, keys[i], values[i], p)
         h = _cross_attention(layer.cross_attention, h, cache.context_keys[i], cache.context_values[i],
                              cache.context_out[i])  # fmt: skip
         h = layer.mlp(h)
     if decoder.final_norm is not None:
         h = decoder.final_norm(h)
     delta, std = decoder.head(h)
-    cache = cache._replace(keys=tuple(keys), values=tuple(values), length=p + 1, previous=token)
+    cache = cache._replace(keys=tuple(keys), values=tuple(values), length=p + 1, previous=token, ancestors=ancestors)
     return cache, token + velocity + delta, std
 
 
@@ -183,10 +224,16 @@ def decode_step(
 
 def tile_beams(cache: DecoderCache, beams: int) -> DecoderCache:
     """``beams`` copies of one cache: keys/values (beams, H, dh, S) per layer, previous (beams, d);
-    for one beam, the cache itself (no beam axis)."""
+    in the ancestry layout (``ANCESTRY_CACHE``) keys/values (S, beams, H, dh) and ancestors
+    (beams, S); for one beam, the cache itself (no beam axis)."""
     if beams == 1:
         return cache
     tile = lambda a: jnp.broadcast_to(a, (beams, *a.shape))  # noqa: E731
+    if _ancestry():  # (H, dh, S) -> (S, B, H, dh); every beam's history is beam 0's so far
+        rows = lambda a: jnp.broadcast_to(jnp.moveaxis(a, -1, 0)[:, None], (a.shape[-1], beams, *a.shape[:-1]))  # noqa: E731
+        return cache._replace(keys=jax.tree.map(rows, cache.keys), values=jax.tree.map(rows, cache.values),
+                              previous=tile(cache.previous),
+                              ancestors=jnp.zeros((beams, cache.keys[0].shape[-1]), jnp.int32))  # fmt: skip
     return cache._replace(keys=jax.tree.map(tile, cache.keys), values=jax.tree.map(tile, cache.values),
                           previous=tile(cache.previous))  # fmt: skip
 
@@ -200,6 +247,8 @@ def select_beams(cache: DecoderCache, parent: Int[Array, " B"]) -> DecoderCache:
     if _single(cache):
         return cache  # one beam: its parent is itself
     select = lambda a: a[parent]  # noqa: E731
+    if cache.ancestors is not None:
+        return cache._replace(ancestors=select(cache.ancestors), previous=select(cache.previous))
     keys, values = jax.tree.map(select, cache.keys), jax.tree.map(select, cache.values)
     return cache._replace(keys=keys, values=values, previous=select(cache.previous))
 
