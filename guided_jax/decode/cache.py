@@ -69,12 +69,17 @@ def _residual(block: ResidualAttention, h, out):
     return h + out if block.pre_norm else block.norm(h + out)
 
 
+def _scaled_query(attention, x, head_dim: int):
+    """The query of ``x`` (..., D) per head (..., H, dh), scaled by 1 / sqrt(dh)."""
+    return attention.query(x).reshape(*x.shape[:-1], attention.heads, -1) * (1.0 / math.sqrt(head_dim))
+
+
 def _self_attention(block: ResidualAttention, h, x, keys, values, p):
     """Causal self-attention of the new token(s) (query from ``x`` (..., D), the block's input)
     onto ``keys``/``values`` (..., H, dh, S), which already hold the new token at position ``p``:
     positions 0 .. p are visible. Leading axes (beams) are batched by the einsums, not by vmap."""
     attention = block.attention
-    q = attention.query(x).reshape(*x.shape[:-1], attention.heads, -1) * (1.0 / math.sqrt(keys.shape[-2]))
+    q = _scaled_query(attention, x, keys.shape[-2])
     visible = jnp.arange(keys.shape[-1]) <= p
     scores = jnp.where(visible, jnp.einsum("...hd,...hds->...hs", q, keys), NEG_INF)  # (..., H, S)
     weights = jnp.exp(scores - scores.max(axis=-1, keepdims=True))
@@ -86,7 +91,7 @@ def _self_attention_ancestry(block: ResidualAttention, h, x, keys, values, ances
     """:func:`_self_attention` of beams (B, D) onto ``keys``/``values`` (S, B, H, dh) in the
     ancestry layout: beam b's position s is row ``ancestors[b, s]`` (B, S)."""
     attention = block.attention
-    q = attention.query(x).reshape(*x.shape[:-1], attention.heads, -1) * (1.0 / math.sqrt(keys.shape[-1]))
+    q = _scaled_query(attention, x, keys.shape[-1])
     position = jnp.arange(keys.shape[0])
     own_keys = keys[position[None], ancestors]  # (B, S, H, dh): a gather XLA GPU fuses into the reduce
     scores = jnp.where((position <= p)[None, :, None], (q[:, None] * own_keys).sum(-1), NEG_INF)  # (B, S, H)
@@ -102,8 +107,7 @@ def _cross_attention(block: ResidualAttention, h, keys, values, out):
     if keys.shape[-1] == 1:
         return _residual(block, h, out)  # shared by every beam
     x = block.norm(h) if block.pre_norm else h
-    q = attention.query(x).reshape(*x.shape[:-1], attention.heads, -1)
-    scores = jnp.einsum("...hd,hdk->...hk", q * (1.0 / math.sqrt(q.shape[-1])), keys)
+    scores = jnp.einsum("...hd,hdk->...hk", _scaled_query(attention, x, keys.shape[-2]), keys)
     mixed = jnp.einsum("...hk,hdk->...hd", jax.nn.softmax(scores, axis=-1), values)
     return _residual(block, h, attention.out(mixed.reshape(h.shape)))
 

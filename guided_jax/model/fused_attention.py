@@ -4,9 +4,9 @@ For the paper's small heads (8 heads of size 2, at most 64 queries and keys) XLA
 (H, n, s) score, weight and gradient tensors in GPU memory and makes several passes over them.
 Here each program holds one head's whole (n, s) tile in registers: the forward writes only the
 output and each row's softmax maximum and sum, and the backward recomputes the weights from
-them, so nothing of size n × s touches memory. Products over the head size are broadcast-multiply-adds (a head
-of size 2 is far below a tensor-core tile). Queries and keys are padded to powers of two
-(padded keys are masked, padded queries dropped).
+them, so nothing of size n × s touches memory. Products over the head size are
+broadcast-multiply-adds (a head of size 2 is far below a tensor-core tile). Queries and keys
+are padded to powers of two (padded keys are masked, padded queries dropped).
 
 Layout inside the kernels: (H, dh, n), so each program loads rows of length n. One example per
 call (as every module here); ``jax.vmap`` adds the batch to the kernel's grid. Equal to
@@ -96,8 +96,8 @@ def _compiler_params(tile: int):
     return plgpu.CompilerParams(num_warps=4 if tile <= 64 * 64 else 8, num_stages=1)
 
 
-def _call(kernel, out_shape, in_specs, out_specs, heads, interpret):
-    tile = in_specs[3].block_shape[0] * in_specs[3].block_shape[1]  # the (n_pad, s_pad) bias block
+def _call(kernel, out_shape, in_specs, out_specs, heads, tile: int, interpret):
+    """``kernel`` over one program per head; ``tile`` = n_pad * s_pad (sizes the warps)."""
     params = {} if interpret else {"compiler_params": _compiler_params(tile)}
     return pl.pallas_call(kernel, out_shape=out_shape, grid=(heads,), in_specs=in_specs, out_specs=out_specs,
                           interpret=interpret, **params)  # fmt: skip
@@ -135,6 +135,7 @@ def _fused_forward(q, k, v, mask, causal, interpret):
         [_spec(dh, n_pad), _spec(dh, s_pad), _spec(dh, s_pad), _bias_spec(n_pad, s_pad)],
         (_spec(dh, n_pad), _spec(None, n_pad), _spec(None, n_pad)),
         heads,
+        n_pad * s_pad,
         interpret,
     )(qt, kt, vt, bias)
     out = jnp.transpose(out_t[..., :n], (2, 0, 1))
@@ -154,6 +155,7 @@ def _fused_backward(causal, interpret, residuals, d_out):
          _spec(None, n_pad), _spec(None, n_pad), _spec(dh, n_pad)],
         (_spec(dh, n_pad), _spec(dh, s_pad), _spec(dh, s_pad)),
         heads,
+        n_pad * s_pad,
         interpret,
     )(_layout(q, n_pad), _layout(k, s_pad), _layout(v, s_pad), _bias(mask, n, s, n_pad, s_pad), out_t, top, total,
       _layout(d_out, n_pad))  # fmt: skip
