@@ -57,7 +57,8 @@ class DecoderCache(NamedTuple):
 # no cache array is copied per step. The default layout gathers and copies every cache array
 # per step, ~1.7 GB per step at 1,024 problems x 25 beams (benchmarks/RESULTS.md). On this CPU
 # the ancestry layout is slower (row gathers; micro-benchmark 19-25 against 12-15 ms).
-# False: off; True: on; None: on GPUs. Read when beams are tiled (``tile_beams``).
+# False: off; True: on; None: on GPUs. Read when beams are tiled (``tile_beams``), i.e. when a
+# program is traced: set it before the first call (a compiled program keeps its layout).
 ANCESTRY_CACHE: bool | None = False
 
 
