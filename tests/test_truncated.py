@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from guided_jax.decode import threefry
 from guided_jax.decode.truncated import standard_truncated_normal, truncated_normal, truncated_normal_mean
 
 INF = np.inf
@@ -118,3 +119,27 @@ def test_sampling_stays_differentiable_also_under_vmap():
 
     means = jnp.array([0.2, -3.0, 2.5])
     np.testing.assert_allclose(jax.vmap(jax.grad(sample))(means), [jax.grad(sample)(m) for m in means], rtol=1e-6)
+
+
+@pytest.mark.parametrize("shape", [(3,), (25, 25, 3), (7, 1, 5)])
+def test_unrolled_threefry_draws_what_jax_random_draws(shape):
+    """Bit for bit under jit: typed and legacy keys, one key and vmapped keys."""
+
+    def both(key):
+        return threefry.uniform(key, shape, 1e-7, 1.0), jax.random.uniform(key, shape, minval=1e-7, maxval=1.0)
+
+    for key in (jax.random.key(11), jax.random.PRNGKey(12)):
+        ours, theirs = jax.jit(both)(key)
+        np.testing.assert_array_equal(ours, theirs)
+        ours, theirs = jax.jit(jax.vmap(both))(jax.random.split(key, 62))
+        np.testing.assert_array_equal(ours, theirs)
+    counts = jnp.arange(4, dtype=jnp.uint32), jnp.arange(4, dtype=jnp.uint32) * 7
+    hashed = threefry.threefry2x32(np.uint32(5), np.uint32(9), *counts)
+    reference = jax.extend.random.threefry_2x32(jnp.array([5, 9], jnp.uint32), jnp.concatenate(counts))
+    np.testing.assert_array_equal(jnp.concatenate(hashed), reference)
+
+
+def test_other_key_implementations_fall_back_to_jax_random():
+    key = jax.random.key(3, impl="rbg")
+    reference = jax.random.uniform(key, (4, 3), minval=1e-7, maxval=1.0)
+    np.testing.assert_array_equal(threefry.uniform(key, (4, 3), 1e-7, 1.0), reference)

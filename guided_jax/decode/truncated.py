@@ -20,6 +20,8 @@ import jax.numpy as jnp
 from jax.scipy.special import log_ndtr, ndtri
 from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
+from guided_jax.decode import threefry
+
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 _NEWTON_STEPS = 6
 _DEEP_TAIL = -30.0  # log_p below which ndtri(exp(log_p)) loses accuracy: Newton from an asymptotic start
@@ -111,8 +113,9 @@ def truncated_from_uniform(
 
 
 def uniform(key: PRNGKeyArray, shape) -> Float[Array, "..."]:
-    """The uniform draws in [1e-7, 1) that :func:`standard_truncated_normal` uses for ``key``."""
-    return jax.random.uniform(key, shape, minval=1e-7, maxval=1.0)
+    """The uniform draws in [1e-7, 1) that :func:`standard_truncated_normal` uses for ``key``:
+    ``jax.random.uniform``'s, by an unrolled hash (``threefry.uniform``: faster on CPU)."""
+    return threefry.uniform(key, shape, minval=1e-7, maxval=1.0)
 
 
 def standard_truncated_normal(

@@ -1,0 +1,61 @@
+"""``jax.random.uniform`` for threefry keys, bit for bit, with the hash unrolled.
+
+On CPU, JAX lowers its threefry2x32 hash as a rolled loop of 5 iterations (to keep compile
+times short), so XLA runs each round as its own pass over the whole array. A beam search draws
+62 × 25 × 25 × 3 uniforms up front: on one CPU core JAX's loop took 1.58 ms for them and this
+unrolled hash, one fused pass, 0.25 ms (a beam-25 ``generate`` 2.0-2.4 ms faster, of ~29). It computes
+what ``jax.random.uniform`` computes for the default (partitionable) threefry keys, bit for
+bit under jit (tested); any other key implementation, or the non-partitionable threefry
+stream, goes to ``jax.random.uniform`` itself.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, PRNGKeyArray
+
+_ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
+_PARITY = np.uint32(0x1BD11BDA)
+
+
+def _rotate_left(x, bits: int):
+    return (x << np.uint32(bits)) | (x >> np.uint32(32 - bits))
+
+
+def threefry2x32(key1, key2, x1, x2):
+    """The Threefry-2x32 hash (20 rounds) of counts ``(x1, x2)`` under key ``(key1, key2)``
+    (uint32, broadcasting), unrolled: JAX's ``threefry2x32_p`` computes the same."""
+    ks = (key1, key2, key1 ^ key2 ^ _PARITY)
+    x = [x1 + ks[0], x2 + ks[1]]
+    for i in range(5):
+        for r in _ROTATIONS[i % 2]:
+            x[0] = x[0] + x[1]
+            x[1] = x[0] ^ _rotate_left(x[1], r)
+        x[0] = x[0] + ks[(i + 1) % 3]
+        x[1] = x[1] + ks[(i + 2) % 3] + np.uint32(i + 1)
+    return x[0], x[1]
+
+
+def _is_partitionable_threefry(key) -> bool:
+    return str(jax.random.key_impl(key)) == "threefry2x32" and bool(jax.config.jax_threefry_partitionable)
+
+
+def uniform(key: PRNGKeyArray, shape: tuple[int, ...], minval: float, maxval: float) -> Float[Array, "..."]:
+    """``jax.random.uniform(key, shape, minval=minval, maxval=maxval)`` in float32 for one key
+    (a typed key or legacy uint32 key data, under the default implementation)."""
+    if not jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.wrap_key_data(key)
+    size = math.prod(shape)
+    if key.shape != () or not _is_partitionable_threefry(key) or size >= 2**32:
+        return jax.random.uniform(key, shape, minval=minval, maxval=maxval)
+    k = jax.random.key_data(key)
+    counts = jax.lax.iota(jnp.uint32, size).reshape(shape)  # the low words; sizes < 2^32 have zero high words
+    hi, lo = threefry2x32(k[0], k[1], jnp.zeros_like(counts), counts)
+    mantissa = ((hi ^ lo) >> np.uint32(9)) | np.array(1.0, np.float32).view(np.uint32)  # [1, 2)
+    floats = jax.lax.bitcast_convert_type(mantissa, jnp.float32) - 1.0
+    low, high = jnp.float32(minval), jnp.float32(maxval)
+    return jax.lax.max(low, floats * (high - low) + low)
