@@ -92,6 +92,12 @@ def test_via_points_and_spheres_accumulate_padded_and_masked():
     assert float(cons.obstacles.penalty(ends[1])) == 0.0 and float(cons.obstacles.penalty(ends[0])) == 0.0
     np.testing.assert_allclose(cons.obstacles.penalty(ends[1], previous=ends[0]), r[0] ** 2 - 0.0025, rtol=1e-5)
 
+    # the coordinate-major form beam search scores with: the same penalties for (3, *N) points
+    points = jax.random.uniform(jax.random.key(0), (2, 6, 5, 3), minval=-0.4, maxval=2.2)
+    major = cons.obstacles.penalty_major(jnp.moveaxis(points[1], -1, 0), jnp.moveaxis(points[0], -1, 0))
+    np.testing.assert_allclose(major, cons.obstacles.penalty(points[1], previous=points[0]), rtol=1e-6, atol=1e-9)
+    assert (major > 0).sum() >= 2 and (major == 0).sum() >= 2  # the draw has steps inside and outside
+
 
 def test_values_of_one_shape_stack_for_vmap():
     def make(v, t):

@@ -135,31 +135,52 @@ def _both_widths(g: Guided) -> Guided:
     return both._replace(std=both.std * jnp.array([1.0, EXPLORE_NEAR_OBSTACLES], g.std.dtype)[:, None])
 
 
+def _dimension_major(a):  # (B, ., d) -> (d, B, .)
+    return jnp.moveaxis(a, -1, 0)
+
+
+def _end_effector_major(x, norm, kinematics):  # x (d, *N) normalised -> (3, *N) end-effector positions (m)
+    scale, mean = (jnp.expand_dims(a, tuple(range(1, x.ndim))) for a in (norm.scale, norm.mean))
+    physical = x * scale + mean
+    if kinematics is None:
+        return physical
+    for axis in range(1, x.ndim):  # fk of each point: one vmap per trailing axis
+        kinematics = jax.vmap(kinematics, in_axes=axis, out_axes=axis)
+    return kinematics(physical)
+
+
 def score_predictive(u, predictive: BeamPredictive, mean, std, x_t, score, j, cons, norm, kinematics, *, goal,
                      horizon):  # fmt: skip
-    """:func:`score_draws` from the step's :func:`beam_predictive`."""
+    """:func:`score_draws` from the step's :func:`beam_predictive`.
+
+    Candidates are drawn and scored dimension-major, (d, B, R): XLA's CPU loops vectorise
+    along the last axis, and with d (3) last the candidates' quantile and penalty ran 2x slower
+    (measured: beam-25 ``generate`` 26.6 -> 22.4 ms for the quantile alone)."""
     g, wide = predictive.guided, predictive.wide
+    g = jax.tree.map(lambda a: _dimension_major(a[:, None]), g._replace(feasible=None))  # (d, B, 1)
     if predictive.intervals is None:
-        per_candidate = jax.tree.map(lambda a: a[:, None], g)
-        widen = jnp.where(wide, EXPLORE_NEAR_OBSTACLES, 1.0)[..., None]
-        cand = _guided_draw(u, per_candidate._replace(std=per_candidate.std * widen))  # all B x R at once: no vmap
+        widen = jnp.where(wide, EXPLORE_NEAR_OBSTACLES, 1.0)
+        cand = _guided_draw(_dimension_major(u), g._replace(std=g.std * widen))  # all B x R at once: no vmap
     else:
-        pick = lambda a: jnp.where(wide[..., None], a[:, 1:2], a[:, 0:1])  # noqa: E731  (B, 2, d) -> (B, R, d)
-        both = _both_widths(g)
-        cand = _guided_quantile(u, both._replace(std=pick(both.std)), jax.tree.map(pick, predictive.intervals))
+        pick = lambda a: jnp.where(wide, a[..., 1:2], a[..., 0:1])  # noqa: E731  (d, B, 2) -> (d, B, R)
+        widths = jnp.array([1.0, EXPLORE_NEAR_OBSTACLES], g.std.dtype)
+        intervals = jax.tree.map(_dimension_major, predictive.intervals)
+        g = g._replace(std=pick(g.std * widths))
+        cand = _guided_quantile(_dimension_major(u), g, jax.tree.map(pick, intervals))
     obstacles = cons.obstacles
-    end_effector = lambda x: _end_effector_of(x, norm, kinematics)  # noqa: E731
+    end_effector = lambda x: _end_effector_major(x, norm, kinematics)  # noqa: E731
 
     def penalty(cand):  # (B, R): the candidate's swept step and the step after it
-        ee_t, ee_cand = jax.vmap(end_effector)(x_t), jax.vmap(jax.vmap(end_effector))(cand)
-        after = jax.vmap(jax.vmap(end_effector))(_step_after(cand, x_t[:, None], j, goal, horizon))
-        return obstacles.penalty(ee_cand, ee_t[:, None]) + obstacles.penalty(after, ee_cand)
+        x_last = _dimension_major(x_t)[..., None]  # (d, B, 1)
+        ee_t, ee_cand = end_effector(x_last), end_effector(cand)
+        after = end_effector(_step_after(cand, x_last, j, goal[:, None, None], horizon))
+        return obstacles.penalty_major(ee_cand, ee_t) + obstacles.penalty_major(after, ee_cand)
 
     zeros = jnp.zeros(u.shape[:2], u.dtype)
-    ok = jnp.broadcast_to(g.feasible[:, None], u.shape[:2])
-    cand_logp = -gaussian_nll(cand, mean[:, None], std[:, None]).sum(-1)
+    ok = jnp.broadcast_to(predictive.guided.feasible[:, None], u.shape[:2])
+    cand_logp = -gaussian_nll(jnp.moveaxis(cand, 0, -1), mean[:, None], std[:, None]).sum(-1)
     penalty = jax.lax.cond(obstacles.active.any(), penalty, lambda _: zeros, cand)
-    return cand, ok, cand_logp, score[:, None] + cand_logp - penalty
+    return jnp.moveaxis(cand, 0, -1), ok, cand_logp, score[:, None] + cand_logp - penalty
 
 
 def score_draws(u, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics, *, goal, horizon):

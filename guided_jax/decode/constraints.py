@@ -344,6 +344,20 @@ class Spheres(eqx.Module):
         depth = self._depth(point, previous, 1 + SEARCH_MARGIN)
         return jnp.sum(jnp.where(self.active, self.weight * jnp.maximum(depth, 0.0), 0.0), axis=-1)
 
+    def penalty_major(self, point: Float[Array, "3 ..."], previous: Float[Array, "3 ..."]) -> Float[Array, "..."]:
+        """:meth:`penalty` of swept steps given coordinate-major, (3, *N) -> (*N): the spheres'
+        axis leads too, (O, *N), so that XLA's CPU loops run along the points, not along 3 or O."""
+
+        def lead(a):  # (O,) -> (O, 1, ..., 1) against the points' (*N)
+            return jnp.expand_dims(a, tuple(range(1, point.ndim)))
+
+        center = [lead(c) for c in _coordinates(self.center)]
+        nearest = _nearest(list(previous[:, None]), list(point[:, None]), center)
+        diff = [n - c for n, c in zip(nearest, center, strict=True)]
+        depth = jnp.square(lead(self.radius) * (1 + SEARCH_MARGIN)) - _dot3(diff, diff)
+        weight = lead(jnp.broadcast_to(self.weight, self.radius.shape))
+        return jnp.sum(jnp.where(lead(self.active), weight * jnp.maximum(depth, 0.0), 0.0), axis=0)
+
     def near(self, point: Float[Array, "*B 3"], previous: Float[Array, "*B 3"], grow: float) -> Bool[Array, "*B"]:
         """Whether the segment ``previous -> point`` enters some active sphere grown ``grow`` times."""
         return (self.active & (self._depth(point, previous, grow) > 0)).any(axis=-1)
