@@ -139,7 +139,12 @@ def test_unrolled_threefry_draws_what_jax_random_draws(shape):
     np.testing.assert_array_equal(jnp.concatenate(hashed), reference)
 
 
-def test_other_key_implementations_fall_back_to_jax_random():
+def test_other_key_implementations_and_streams_fall_back_to_jax_random():
     key = jax.random.key(3, impl="rbg")
     reference = jax.random.uniform(key, (4, 3), minval=1e-7, maxval=1.0)
     np.testing.assert_array_equal(threefry.uniform(key, (4, 3), 1e-7, 1.0), reference)
+    key = jax.random.key(4)
+    with jax.threefry_partitionable(False):  # the other threefry stream: jax.random's own draws
+        ours = jax.jit(lambda k: threefry.uniform(k, (5, 3), 1e-7, 1.0))(key)
+        np.testing.assert_array_equal(ours, jax.jit(lambda k: jax.random.uniform(k, (5, 3), minval=1e-7))(key))
+    assert not np.array_equal(ours, threefry.uniform(key, (5, 3), 1e-7, 1.0))
