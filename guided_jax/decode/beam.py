@@ -178,9 +178,10 @@ def score_predictive(u, predictive: BeamPredictive, mean, std, x_t, score, j, co
 
     zeros = jnp.zeros(u.shape[:2], u.dtype)
     ok = jnp.broadcast_to(predictive.guided.feasible[:, None], u.shape[:2])
-    cand_logp = -gaussian_nll(jnp.moveaxis(cand, 0, -1), mean[:, None], std[:, None]).sum(-1)
     penalty = jax.lax.cond(obstacles.active.any(), penalty, lambda _: zeros, cand)
-    return jnp.moveaxis(cand, 0, -1), ok, cand_logp, score[:, None] + cand_logp - penalty
+    cand = jnp.moveaxis(cand, 0, -1)  # (B, R, d)
+    cand_logp = -gaussian_nll(cand, mean[:, None], std[:, None]).sum(-1)  # summed over d last: a sum over the
+    return cand, ok, cand_logp, score[:, None] + cand_logp - penalty  # leading axis rounded differently under vmap
 
 
 def score_draws(u, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics, *, goal, horizon):
