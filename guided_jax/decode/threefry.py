@@ -3,7 +3,7 @@
 On CPU, JAX lowers its threefry2x32 hash as a rolled loop of 5 iterations (to keep compile
 times short), so XLA runs each round as its own pass over the whole array. A beam search draws
 62 × 25 × 25 × 3 uniforms up front: on one CPU core JAX's loop took 1.58 ms for them and this
-unrolled hash, one fused pass, 0.25 ms (a beam-25 ``generate`` 2.0-2.4 ms faster, of ~29). It computes
+unrolled hash, one fused pass, 0.25 ms (a beam-25 ``generate`` 1.9-2.5 ms faster, of ~29). It computes
 what ``jax.random.uniform`` computes for the default (partitionable) threefry keys, bit for
 bit under jit (tested); any other key implementation, or the non-partitionable threefry
 stream, goes to ``jax.random.uniform`` itself.
