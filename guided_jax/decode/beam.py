@@ -156,17 +156,16 @@ def score_predictive(u, predictive: BeamPredictive, mean, std, x_t, score, j, co
     Candidates are drawn and scored dimension-major, (d, B, R): XLA's CPU loops vectorise
     along the last axis, and with d (3) last the candidates' quantile and penalty ran 2x slower
     (measured: beam-25 ``generate`` 26.6 -> 22.4 ms for the quantile alone)."""
-    g, wide = predictive.guided, predictive.wide
-    g = jax.tree.map(lambda a: _dimension_major(a[:, None]), g._replace(feasible=None))  # (d, B, 1)
+    guided, wide = predictive.guided._replace(feasible=None), predictive.wide
     if predictive.intervals is None:
+        g = jax.tree.map(lambda a: _dimension_major(a[:, None]), guided)  # (d, B, 1)
         widen = jnp.where(wide, EXPLORE_NEAR_OBSTACLES, 1.0)
         cand = _guided_draw(_dimension_major(u), g._replace(std=g.std * widen))  # all B x R at once: no vmap
     else:
         pick = lambda a: jnp.where(wide, a[..., 1:2], a[..., 0:1])  # noqa: E731  (d, B, 2) -> (d, B, R)
-        widths = jnp.array([1.0, EXPLORE_NEAR_OBSTACLES], g.std.dtype)
+        both = jax.tree.map(_dimension_major, _both_widths(guided))  # std (d, B, 2), the rest (d, B, 1)
         intervals = jax.tree.map(_dimension_major, predictive.intervals)
-        g = g._replace(std=pick(g.std * widths))
-        cand = _guided_quantile(_dimension_major(u), g, jax.tree.map(pick, intervals))
+        cand = _guided_quantile(_dimension_major(u), both._replace(std=pick(both.std)), jax.tree.map(pick, intervals))
     obstacles = cons.obstacles
     end_effector = lambda x: _end_effector_major(x, norm, kinematics)  # noqa: E731
 

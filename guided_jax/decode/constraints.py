@@ -341,34 +341,37 @@ class Spheres(eqx.Module):
         the segment ``previous -> point`` (the swept step: a step may not jump through a sphere),
         and r_o is ``radius_o`` grown by ``SEARCH_MARGIN`` (a beam grazing it still clears the
         sphere itself). Any leading shape (broadcasting ``point`` with ``previous``)."""
-        depth = self._depth(point, previous, 1 + SEARCH_MARGIN)
-        return jnp.sum(jnp.where(self.active, self.weight * jnp.maximum(depth, 0.0), 0.0), axis=-1)
+        return self._penalty(_coordinates(point), None if previous is None else _coordinates(previous))
 
     def penalty_major(self, point: Float[Array, "3 ..."], previous: Float[Array, "3 ..."]) -> Float[Array, "..."]:
-        """:meth:`penalty` of swept steps given coordinate-major, (3, *N) -> (*N): the spheres'
-        axis leads too, (O, *N), so that XLA's CPU loops run along the points, not along 3 or O."""
-
-        def lead(a):  # (O,) -> (O, 1, ..., 1) against the points' (*N)
-            return jnp.expand_dims(a, tuple(range(1, point.ndim)))
-
-        center = [lead(c) for c in _coordinates(self.center)]
-        nearest = _nearest(list(previous[:, None]), list(point[:, None]), center)
-        diff = [n - c for n, c in zip(nearest, center, strict=True)]
-        depth = jnp.square(lead(self.radius) * (1 + SEARCH_MARGIN)) - _dot3(diff, diff)
-        weight = lead(jnp.broadcast_to(self.weight, self.radius.shape))
-        return jnp.sum(jnp.where(lead(self.active), weight * jnp.maximum(depth, 0.0), 0.0), axis=0)
+        """:meth:`penalty` of swept steps given coordinate-major, (3, *N) -> (*N), as beam search
+        holds its candidates (a trailing axis of 3 slowed XLA's CPU loops 2x)."""
+        return self._penalty(list(point), list(previous))
 
     def near(self, point: Float[Array, "*B 3"], previous: Float[Array, "*B 3"], grow: float) -> Bool[Array, "*B"]:
         """Whether the segment ``previous -> point`` enters some active sphere grown ``grow`` times."""
-        return (self.active & (self._depth(point, previous, grow) > 0)).any(axis=-1)
+        depth = self._depth(_coordinates(point), _coordinates(previous), grow)
+        return (_lead(self.active, depth.ndim) & (depth > 0)).any(axis=0)
 
-    def _depth(self, point, previous, grow: float) -> Float[Array, "*B O"]:
-        """``(grow r_o)² - d_o²``: d_o from each centre to ``point``, or to the segment from ``previous``."""
-        point = _coordinates(point[..., None, :])  # (*B, 1) each, against the centres' (O,)
-        center = _coordinates(self.center)
-        nearest = point if previous is None else _nearest(_coordinates(previous[..., None, :]), point, center)
+    def _penalty(self, point: list, previous: list | None) -> Array:
+        depth = self._depth(point, previous, 1 + SEARCH_MARGIN)
+        weight = _lead(jnp.broadcast_to(self.weight, self.radius.shape), depth.ndim)
+        return jnp.sum(jnp.where(_lead(self.active, depth.ndim), weight * jnp.maximum(depth, 0.0), 0.0), axis=0)
+
+    def _depth(self, point: list, previous: list | None, grow: float) -> Float[Array, "O ..."]:
+        """``(grow r_o)² - d_o²`` (O, *N): d_o from each centre to ``point``, or to the segment
+        from ``previous`` (coordinate lists of broadcasting (*N) arrays). The spheres' axis leads,
+        so that XLA's CPU loops run along the points, not along O."""
+        ndim = 1 + max(jnp.ndim(c) for c in point + (previous or []))
+        center = [_lead(c, ndim) for c in _coordinates(self.center)]
+        nearest = point if previous is None else _nearest(previous, point, center)
         diff = [n - c for n, c in zip(nearest, center, strict=True)]
-        return jnp.square(self.radius * grow) - _dot3(diff, diff)
+        return jnp.square(_lead(self.radius, ndim) * grow) - _dot3(diff, diff)
+
+
+def _lead(a: Array, ndim: int) -> Array:
+    """(O,) -> (O, 1, ..., 1) of ``ndim`` axes: per sphere, against points of any shape."""
+    return jnp.expand_dims(a, tuple(range(1, ndim)))
 
 
 def nearest_on_segment(a: Float[Array, "*B 3"], b: Float[Array, "*B 3"], c: Float[Array, "*B 3"]) -> Array:
