@@ -140,13 +140,10 @@ def _dimension_major(a):  # (B, ., d) -> (d, B, .)
 
 
 def _end_effector_major(x, norm, kinematics):  # x (d, *N) normalised -> (3, *N) end-effector positions (m)
-    scale, mean = (jnp.expand_dims(a, tuple(range(1, x.ndim))) for a in (norm.scale, norm.mean))
-    physical = x * scale + mean
-    if kinematics is None:
-        return physical
-    for axis in range(1, x.ndim):  # fk of each point: one vmap per trailing axis
-        kinematics = jax.vmap(kinematics, in_axes=axis, out_axes=axis)
-    return kinematics(physical)
+    point = lambda x: _end_effector_of(x, norm, kinematics)  # noqa: E731
+    for axis in range(1, x.ndim):  # one vmap per trailing axis, points staying dimension-major
+        point = jax.vmap(point, in_axes=axis, out_axes=axis)
+    return point(x)
 
 
 def score_predictive(u, predictive: BeamPredictive, mean, std, x_t, score, j, cons, norm, kinematics, *, goal,
