@@ -1,0 +1,87 @@
+"""Where a model's posterior reconstruction error comes from (issue 3's ≤ 1 cm target).
+
+    python benchmarks/recon_breakdown.py                       # shipped panda-ee, 512 test trajectories
+    python benchmarks/recon_breakdown.py --model runs/x/best.gjm --robot panda --count 2048
+
+On the recipe's test split (`experiments/pretrained.py` SPLIT) of an end-effector model, prints
+(cm): the posterior-mean reconstruction error (the model card's measure) and its quantiles; its
+mean by time step next to the data's step length; the error with timing removed (distance of
+each reconstructed point to the original polyline); the error by path curvature (path length
+over chord); and the teacher-forced one-step error with the posterior's and the prior's mean
+latent, next to the decoder's predictive std.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from guided_jax.data import Dataset
+from guided_jax.metrics import trajectory_distances
+from guided_jax.model import load_model
+from guided_jax.pretrained import load_pretrained
+
+SPLIT = (20_000, 2_048, 2_048)  # experiments/pretrained.py
+
+
+def polyline_distance(points: np.ndarray, path: np.ndarray, samples: int = 20) -> np.ndarray:
+    """(T,) distance of each of ``points`` (T, 3) to the polyline through ``path`` (T, 3)."""
+    s = np.linspace(0.0, 1.0, samples)[None, :, None]
+    dense = (path[:-1, None] * (1 - s) + path[1:, None] * s).reshape(-1, 3)
+    return np.min(np.linalg.norm(points[:, None] - dense[None], axis=-1), axis=1)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--model", default="panda-ee", help="a pretrained name or a .gjm path")
+    parser.add_argument("--robot", default="panda", help="whose test split (data/ROBOT.npz)")
+    parser.add_argument("--data-dir", default="data")
+    parser.add_argument("--count", type=int, default=512, help="test trajectories")
+    args = parser.parse_args()
+
+    model = load_model(args.model) if Path(args.model).suffix == ".gjm" else load_pretrained(args.model)
+    if model.space != "ee":
+        raise SystemExit(f"--model: an end-effector model is needed, {args.model!r} is {model.space}")
+    test = Dataset.load(Path(args.data_dir) / f"{args.robot}.npz").split(*SPLIT)[2].ee[: args.count]
+    cm = lambda a: np.round(100 * np.asarray(a, np.float64), 2)  # noqa: E731  (m -> cm)
+
+    post = trajectory_distances(model, test, key=jax.random.key(0))["posterior_traj"]
+    err = np.linalg.norm(post - test, axis=-1)  # (N, T)
+    per_traj = err[:, 1:-1].mean(-1)
+    print(f"posterior reconstruction, {len(test)} trajectories: mean {cm(per_traj.mean())} cm, "
+          f"quantiles 10/25/50/75/90/99 % {cm(np.percentile(per_traj, [10, 25, 50, 75, 90, 99]))}")  # fmt: skip
+    step = np.linalg.norm(np.diff(test, axis=1), axis=-1)
+    print("mean error at steps 0, 4, 8, ...:", cm(err.mean(0)[::4]))
+    print("data step length at steps 0, 4, ...:", cm(step.mean(0)[::4]))
+    timing_free = np.array([polyline_distance(p, t)[1:-1].mean() for p, t in zip(post, test, strict=True)])
+    print(f"timing removed (distance to the original polyline): mean {cm(timing_free.mean())} cm")
+    ratio = step.sum(1) / np.maximum(np.linalg.norm(test[:, -1] - test[:, 0], axis=-1), 1e-6)
+    for lo, hi in ((1.0, 1.2), (1.2, 1.5), (1.5, np.inf)):
+        pick = (ratio >= lo) & (ratio < hi)
+        if pick.any():
+            error = cm(per_traj[pick].mean())
+            print(f"path length / chord in [{lo}, {hi}): {pick.sum()} trajectories, error {error} cm")
+
+    norm, cvae = model.normalizer, model.cvae
+
+    def one_step(x, latent):  # teacher-forced predictions of x_2 .. x_T-1 (physical units)
+        u = norm.encode(x)
+        z = cvae.posterior(u)[0] if latent == "posterior" else cvae.prior(u[0], u[-1], u.shape[0])[0]
+        mean, std = cvae.teacher_forced(u, z)
+        return norm.decode(mean), std * norm.scale
+
+    for latent in ("posterior", "prior"):
+        mean, std = jax.jit(jax.vmap(lambda x: one_step(x, latent)))(jnp.asarray(test))  # noqa: B023
+        tf_err = np.linalg.norm(np.asarray(mean) - test[:, 1:-1], axis=-1)
+        print(f"teacher-forced one-step error, {latent} mean latent: mean {cm(tf_err.mean())} cm; "
+              f"at steps 0, 4, ...: {cm(tf_err.mean(0)[::4])}")  # fmt: skip
+        if latent == "posterior":
+            print("  predictive std (norm over d) at steps 0, 4, ...:", cm(np.linalg.norm(std, axis=-1).mean(0)[::4]))
+
+
+if __name__ == "__main__":
+    main()
