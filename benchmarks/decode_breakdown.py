@@ -2,6 +2,7 @@
 
     python benchmarks/decode_breakdown.py --variant base            # CPU, one problem
     python benchmarks/decode_breakdown.py --variant no-gather --batch 1024
+    python benchmarks/decode_breakdown.py --batch 32 --map 0          # lax.map over goals, not vmap
 
 Variants (run each in its own process: the compiled program is cached per function): ``base``;
 ``ancestry`` (the same search with the ancestry cache layout, ``cache.ANCESTRY_CACHE``: caches
@@ -55,6 +56,8 @@ def main() -> None:
     parser.add_argument("--variant", default="base", choices=VARIANTS)
     parser.add_argument("--width", type=int, default=32, help="embed_dim of the compact config")
     parser.add_argument("--batch", type=int, default=0, help="vmap over this many goals (0: one problem)")
+    parser.add_argument("--map", type=int, default=None, metavar="CHUNK",
+                        help="jax.lax.map over the --batch goals, CHUNK at a time (0: one), not vmap")  # fmt: skip
     parser.add_argument("--repeat", type=int, default=10)
     parser.add_argument("--sync-dispatch", action="store_true")
     args = parser.parse_args()
@@ -68,7 +71,10 @@ def main() -> None:
 
     if args.batch:
         keys, goals = batch_of_goals(goal, args.batch)
-        run = jax.jit(jax.vmap(one))
+        if args.map is None:
+            run = jax.jit(jax.vmap(one))
+        else:  # a scan over chunks of goals, each chunk vmapped
+            run = jax.jit(lambda k, g: jax.lax.map(lambda a: one(*a), (k, g), batch_size=args.map or None))
         call = lambda: run(keys, goals)  # noqa: E731
     else:
         call = lambda: one(jax.random.key(2), goal)  # noqa: E731
@@ -80,7 +86,9 @@ def main() -> None:
         times.append(time.perf_counter() - started)
     ms = 1e3 * float(np.median(times))
     rate = f", {args.batch / ms * 1e3:,.0f} trajectories/s" if args.batch else ""
-    print(f"{args.variant:10s} width {args.width} batch {args.batch or 1}: {ms:.3f} ms{rate} ({jax.devices()[0]})")
+    form = "" if args.map is None or not args.batch else f" (lax.map, chunks of {args.map or 1})"
+    label = f"{args.variant:10s} width {args.width} batch {args.batch or 1}{form}"
+    print(f"{label}: {ms:.3f} ms{rate} ({jax.devices()[0]})")
 
 
 if __name__ == "__main__":
