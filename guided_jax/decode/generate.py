@@ -284,7 +284,8 @@ def generate(
     (``decode/cbs.py``). For joint-space models the robot's joint range is an implicit position
     bound unless ``joint_limits=False``. ``jax.vmap`` over start, goal, constraints (a stack of
     ``Constraints`` values of one shape) and key; one compiled program serves every call of
-    the same shapes and static arguments.
+    the same shapes and static arguments. On a CPU with XLA on one thread, ``jax.lax.map``
+    over problems ran beam search 1.46x faster than ``jax.vmap`` (benchmarks/RESULTS.md).
     """
     d = model.config.data_dim
     if isinstance(beam_size, bool) or not isinstance(beam_size, int) or beam_size < 1:
