@@ -3,7 +3,7 @@
     python benchmarks/recon_breakdown.py                       # shipped panda-ee, 512 test trajectories
     python benchmarks/recon_breakdown.py --model runs/x/best.gjm --robot panda --count 2048
 
-On the recipe's test split (`experiments/pretrained.py` SPLIT) of an end-effector model, prints
+On the test split (``Dataset.split()``'s default, as the recipes use) of an end-effector model, prints
 (cm): the posterior-mean reconstruction error (the model card's measure) and its quantiles; its
 mean by time step next to the data's step length; the error with timing removed (distance of
 each reconstructed point to the original polyline); the error by path curvature (path length
@@ -21,11 +21,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from guided_jax.data import Dataset
-from guided_jax.metrics import trajectory_distances
+from guided_jax.metrics import posterior_reconstruction
 from guided_jax.model import load_model
 from guided_jax.pretrained import load_pretrained
-
-SPLIT = (20_000, 2_048, 2_048)  # experiments/pretrained.py
 
 
 def polyline_distance(points: np.ndarray, path: np.ndarray, samples: int = 20) -> np.ndarray:
@@ -46,10 +44,10 @@ def main() -> None:
     model = load_model(args.model) if Path(args.model).suffix == ".gjm" else load_pretrained(args.model)
     if model.space != "ee":
         raise SystemExit(f"--model: an end-effector model is needed, {args.model!r} is {model.space}")
-    test = Dataset.load(Path(args.data_dir) / f"{args.robot}.npz").split(*SPLIT)[2].ee[: args.count]
+    test = Dataset.load(Path(args.data_dir) / f"{args.robot}.npz").split()[2].ee[: args.count]
     cm = lambda a: np.round(100 * np.asarray(a, np.float64), 2)  # noqa: E731  (m -> cm)
 
-    post = trajectory_distances(model, test, key=jax.random.key(0))["posterior_traj"]
+    post = np.asarray(jax.jit(jax.vmap(lambda x: posterior_reconstruction(model, x)))(jnp.asarray(test)))
     err = np.linalg.norm(post - test, axis=-1)  # (N, T)
     per_traj = err[:, 1:-1].mean(-1)
     print(f"posterior reconstruction, {len(test)} trajectories: mean {cm(per_traj.mean())} cm, "

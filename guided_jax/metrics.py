@@ -26,23 +26,26 @@ def per_sample_distance(model: TrajectoryModel, generated, original, dof: int | 
     return jnp.linalg.norm(err, axis=-1)
 
 
+def posterior_reconstruction(model: TrajectoryModel, x_phys: Float[Array, "T d"]) -> Float[Array, "T d"]:
+    """``x_phys`` (physical units) reconstructed: its posterior's mean latent, decoded along the
+    mean path (KV-cached); one trajectory (batch with ``jax.vmap`` or ``jax.lax.map``)."""
+    norm, cvae = model.normalizer, model.cvae
+    u = norm.encode(x_phys)
+    z, _ = cvae.posterior(u)
+    return norm.decode(mean_path(cvae.decoder, z, u[0], u[-1], x_phys.shape[0]))
+
+
 @functools.partial(jax.jit, static_argnames=("dof",))
 def _distances(model: TrajectoryModel, x_phys, key, cons, dof):
     from guided_jax.decode.generate import generate
 
-    norm, cvae = model.normalizer, model.cvae
     horizon = x_phys.shape[1]
-
-    def posterior_mean(xi):  # the posterior's mean latent, decoded along the mean path
-        u = norm.encode(xi)
-        z, _ = cvae.posterior(u)
-        return norm.decode(mean_path(cvae.decoder, z, u[0], u[-1], horizon))
 
     def prior_sample(xi, k):  # z ~ p(z | x_1, x_T), decoded by sampling (temperature 1)
         return generate(model, xi[0], xi[-1], cons, key=k, horizon=horizon).trajectory
 
     keys = jax.random.split(key, x_phys.shape[0])
-    posterior = jax.lax.map(posterior_mean, x_phys, batch_size=256)
+    posterior = jax.lax.map(functools.partial(posterior_reconstruction, model), x_phys, batch_size=256)
     prior = jax.lax.map(lambda a: prior_sample(*a), (x_phys, keys), batch_size=256)
     return posterior, prior
 

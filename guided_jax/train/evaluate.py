@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from guided_jax.decode.cache import mean_path
+from guided_jax.metrics import posterior_reconstruction
 from guided_jax.model.cvae import CVAE
 from guided_jax.model.trained import TrajectoryModel
 from guided_jax.train.losses import elbo_terms
@@ -44,14 +44,7 @@ def validation_terms(cvae: CVAE, x: Float[Array, "B T d"], key) -> tuple[Array, 
 def reconstruction_errors(model: TrajectoryModel, x_phys: Float[Array, "B T d"]) -> dict[str, Array]:
     """Posterior-mean reconstructions vs ``x_phys``: L2 distance at ``x_{T-1}`` and averaged
     over the trajectory (m for end-effector data; rad RMSE over joints for joint data)."""
-    norm, cvae = model.normalizer, model.cvae
-    x = norm.encode(x_phys)
-
-    def one(xi):
-        z, _ = cvae.posterior(xi)
-        return norm.decode(mean_path(cvae.decoder, z, xi[0], xi[-1], xi.shape[0]))  # KV-cached
-
-    recon = jax.vmap(one)(x)
+    recon = jax.vmap(lambda xi: posterior_reconstruction(model, xi))(x_phys)
     err = recon - x_phys
     if model.space == "joint":
         dist = jnp.sqrt(jnp.mean(jnp.square(err), axis=-1))  # RMSE over (padded) joints
