@@ -26,10 +26,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from guided_jax.data import Dataset, generate_dataset  # noqa: E402
+from guided_jax.data import DEFAULT_SPLIT, Dataset, generate_dataset  # noqa: E402
 from guided_jax.pretrained import PRETRAINED_DIR  # noqa: E402
 
-EPISODES, SPLIT = 24_576, (20_000, 2_048, 2_048)
+EPISODES, SPLIT = 24_576, DEFAULT_SPLIT  # split: train, validation, test
 
 
 @dataclasses.dataclass(frozen=True)
