@@ -48,6 +48,7 @@ class Recipe:
     kl_threshold: float = 2.0
     rec_threshold: float = -6.0
     input_noise: float = 0.05
+    checkpoint_metric: str = "val_nll"  # what picks the shipped step (TrainConfig.checkpoint_metric)
     model_overrides: dict = dataclasses.field(default_factory=dict)  # ModelConfig fields over `config`
     note: str = ""
 
@@ -140,7 +141,7 @@ def train(name: str, args: argparse.Namespace) -> None:
         steps=args.steps or recipe.steps, learning_rate=recipe.learning_rate, lr_schedule=recipe.lr_schedule,
         batch_size=recipe.batch_size,
         kl_threshold=recipe.kl_threshold, rec_threshold=recipe.rec_threshold, input_noise=recipe.input_noise,
-        eval_every=args.eval_every,
+        checkpoint_metric=recipe.checkpoint_metric, eval_every=args.eval_every,
     )  # fmt: skip
     started = time.perf_counter()
     run_training(
@@ -191,7 +192,7 @@ def card(name: str, args: argparse.Namespace) -> None:
         **{k: _summary(v) for k, v in dist.items() if not k.endswith("_traj")},
     }
     log = [json.loads(line) for line in (PRETRAINED_DIR / f"{name}.log.jsonl").read_text().splitlines() if line]
-    best = min(log, key=lambda r: r["val_nll"])
+    best = next(r for r in log if r["step"] == extra["step"])  # the shipped step's evaluation
     card_json = {"figures": figures, "best_validation": best, "steps_trained": log[-1]["step"],
                  "train_seconds": log[-1]["seconds"], "config": header["config"], "recipe": extra["recipe"],
                  "train_config": extra["train_config"], "data": {k: meta[k] for k in meta}}  # fmt: skip
@@ -210,6 +211,9 @@ def _schedule(tc: dict) -> str:
     if tc.get("lr_schedule", "constant") == "cosine":
         return f"cosine decay to {tc['lr_final_fraction']:g}× over {tc['steps']:,} steps"
     return "constant"
+
+
+_METRIC_NAMES = {"val_nll": "validation NLL", "recon_err_mean": "validation reconstruction error"}
 
 
 def _card_markdown(name: str, recipe: Recipe, card: dict) -> str:
@@ -240,7 +244,7 @@ def _card_markdown(name: str, recipe: Recipe, card: dict) -> str:
 - RAdam lr {tc["learning_rate"]} ({_schedule(tc)}), batch {tc["batch_size"]}, mixup {tc["mixup"]}, decoder-input
   noise {tc["input_noise"]}, ξ_rec {tc["rec_threshold"]}, ξ_kl {tc["kl_threshold"]};
   {card["steps_trained"]:,} of {tc["steps"]:,} planned steps in {card["train_seconds"] / 60:.1f} min; shipped weights:
-  the best validation NLL, at step {best["step"]:,}.
+  the best {_METRIC_NAMES[tc.get("checkpoint_metric", "val_nll")]}, at step {best["step"]:,}.
 
 ## Validation (at the shipped step, from the training log)
 val NLL {best["val_nll"]:.2f} nats per trajectory (rec {best["val_rec"]:.3f} nats per element, KL

@@ -13,6 +13,7 @@ import pytest
 import guided_jax as gj
 from guided_jax.cli import main
 from guided_jax.model import load_model, tiny_config
+from guided_jax.model.io import read_header
 from guided_jax.train import (
     TrainConfig,
     elbo_terms,
@@ -168,6 +169,18 @@ def test_log_holds_the_metrics(tmp_path, trajectories):
     with pytest.raises(ValueError, match="data have 7 dimensions"):
         train(trajectories, space="joint", model_config=tiny_config(3), train_config=cfg, out=tmp_path / "k",
               split=(None, 4, 4))  # fmt: skip
+
+
+@pytest.mark.parametrize("metric", ["val_nll", "recon_err_mean"])
+def test_best_model_is_the_lowest_checkpoint_metric_of_the_log(tmp_path, trajectories, metric):
+    cfg = TrainConfig(steps=12, eval_every=2, checkpoint_metric=metric, **FAST)
+    train(trajectories, space="ee", model_config=tiny_config(3), train_config=cfg, out=tmp_path, split=(None, 4, 4))
+    records = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    best = min(records, key=lambda r: r[metric])  # the first of equal values, as the loop keeps it
+    extra = read_header(tmp_path / "best.gjm")["extra"]
+    assert extra["step"] == best["step"] and extra[metric] == best[metric]
+    with pytest.raises(ValueError, match="checkpoint_metric must be one of"):
+        TrainConfig(checkpoint_metric="val_rec")
 
 
 def test_cli_train(tmp_path, trajectories):

@@ -1,9 +1,10 @@
 """Constrained ELBO training: one jit-compiled step, validation, checkpoints, resumption.
 
 A run folder holds ``log.jsonl`` (one JSON line per evaluation), ``best.gjm`` (the model with
-the best validation NLL, a ``save_model`` file) and ``last.ckpt`` (model, optimiser state,
-multipliers and step; an interrupted run resumes from it). Batches depend only on the seed
-and the step number, so a resumed run reaches the same parameters as an uninterrupted one.
+the best validation score, ``TrainConfig.checkpoint_metric``; a ``save_model`` file) and
+``last.ckpt`` (model, optimiser state, multipliers and step; an interrupted run resumes from it).
+Batches depend only on the seed and the step number, so a resumed run reaches the same
+parameters as an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -34,6 +35,8 @@ from guided_jax.train.evaluate import reconstruction_errors, validation_terms
 from guided_jax.train.losses import elbo_terms
 from guided_jax.train.multipliers import Multipliers, init_multipliers, update_multipliers
 
+CHECKPOINT_METRICS = ("val_nll", "recon_err_mean")
+
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
@@ -56,6 +59,11 @@ class TrainConfig:
     input_noise: float = 0.0  # std of the perturbation of decoder inputs (normalised units)
     eval_every: int = 500
     eval_size: int = 256  # validation trajectories decoded autoregressively for the error
+    # what picks best.gjm, lowest wins: "val_nll" (rec + KL, nats per trajectory) or
+    # "recon_err_mean" (posterior-mean autoregressive error over the eval_size trajectories;
+    # m or rad). Late in a run the KL can rise above xi_kl while the reconstruction still
+    # improves, so the NLL's best step can come long before the best reconstruction's.
+    checkpoint_metric: str = "val_nll"
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -70,6 +78,8 @@ class TrainConfig:
             raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
         if not 0 <= self.lr_final_fraction <= 1:
             raise ValueError(f"lr_final_fraction must be in [0, 1], got {self.lr_final_fraction}")
+        if self.checkpoint_metric not in CHECKPOINT_METRICS:
+            raise ValueError(f"checkpoint_metric must be one of {CHECKPOINT_METRICS}, got {self.checkpoint_metric!r}")
 
     def resolved(self, space: str) -> "TrainConfig":
         return dataclasses.replace(
@@ -219,7 +229,7 @@ def train(
 ) -> TrajectoryModel:
     """Train a CVAE on ``data`` (a Dataset, split by ``split``; or ``(train, val)`` arrays in
     physical units, (N, T, d), described by ``metadata``) and return the best model on
-    validation NLL.
+    validation (``train_config.checkpoint_metric``).
 
     A run folder ``out`` with a ``last.ckpt`` of the same settings is resumed; ``steps`` is the
     total to reach (with a constant learning rate it may change between calls).
@@ -298,10 +308,12 @@ def train(
                 window = []
                 if not math.isfinite(record["loss"]):
                     raise FloatingPointError(f"training diverged at step {step}: loss {record['loss']}")
-                if val_nll < best:
-                    best = val_nll
+                score = record[cfg.checkpoint_metric]
+                if score < best:
+                    best = score
                     if dist.is_main():
                         save_model(best_path, model, extra={**extra, "step": step, "val_nll": val_nll,
+                                                             cfg.checkpoint_metric: score,
                                                              "train_config": _jsonable(cfg)})  # fmt: skip
                 if dist.is_main():
                     write_pytree(ckpt_path, _ckpt_header(model_header, cfg, step, best), (model, opt_state, lam))
