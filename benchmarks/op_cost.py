@@ -1,0 +1,51 @@
+"""What one compiled op costs on this backend, whatever its work: a 62-step ``lax.scan`` whose
+body runs ``--ops`` tiny ops on a (25, 32) array, kept apart by ``optimization_barrier`` so that
+XLA cannot fuse them. Compare with the op count of a decoding step (``profile_ops.py``).
+
+    taskset -c 1 python benchmarks/op_cost.py --ops 10 --kind elementwise
+    taskset -c 1 python benchmarks/op_cost.py --ops 100 --kind dot
+(with ``XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"``)
+
+``elementwise``: ``tanh(x) * 1.01`` (one fusion of 800 elements); ``dot``: ``tanh(x @ W)``, W (32, 32).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+
+STEPS = 62  # a T = 64 generate's scan length
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--ops", type=int, default=10, help="ops per scan step")
+    parser.add_argument("--kind", choices=("elementwise", "dot"), default="elementwise")
+    parser.add_argument("--repeat", type=int, default=30)
+    args = parser.parse_args()
+    weight = jnp.eye(32) * 0.5
+
+    def body(x, _):
+        for _ in range(args.ops):
+            x = jnp.tanh(x) * 1.01 if args.kind == "elementwise" else jnp.tanh(x @ weight)
+            x = jax.lax.optimization_barrier(x)
+        return x, None
+
+    run = jax.jit(lambda x: jax.lax.scan(body, x, None, length=STEPS)[0])
+    x = jnp.ones((25, 32))
+    run(x).block_until_ready()
+    times = []
+    for _ in range(args.repeat):
+        start = time.perf_counter()
+        run(x).block_until_ready()
+        times.append(time.perf_counter() - start)
+    median = sorted(times)[len(times) // 2]
+    print(f"{args.kind}, {args.ops} ops per step: {median * 1e3:.3f} ms per scan, "
+          f"{median / STEPS / args.ops * 1e6:.2f} us per op and step ({jax.devices()[0]})")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
