@@ -171,14 +171,20 @@ def test_log_holds_the_metrics(tmp_path, trajectories):
               split=(None, 4, 4))  # fmt: skip
 
 
-@pytest.mark.parametrize("metric", ["val_nll", "recon_err_mean"])
-def test_best_model_is_the_lowest_checkpoint_metric_of_the_log(tmp_path, trajectories, metric):
-    cfg = TrainConfig(steps=12, eval_every=2, checkpoint_metric=metric, **FAST)
-    train(trajectories, space="ee", model_config=tiny_config(3), train_config=cfg, out=tmp_path, split=(None, 4, 4))
-    records = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
-    best = min(records, key=lambda r: r[metric])  # the first of equal values, as the loop keeps it
-    extra = read_header(tmp_path / "best.gjm")["extra"]
-    assert extra["step"] == best["step"] and extra[metric] == best[metric]
+def test_best_model_is_the_lowest_checkpoint_metric_of_the_log(tmp_path, trajectories):
+    # At this learning rate the validation NLL falls at every evaluation while the reconstruction
+    # error is lowest at the first: the two metrics must pick different steps.
+    picked = {}
+    for metric in ("val_nll", "recon_err_mean"):
+        cfg = TrainConfig(steps=16, eval_every=2, checkpoint_metric=metric, **{**FAST, "learning_rate": 1e-2})
+        train(trajectories, space="ee", model_config=tiny_config(3), train_config=cfg, out=tmp_path / metric,
+              split=(None, 4, 4))  # fmt: skip
+        records = [json.loads(line) for line in (tmp_path / metric / "log.jsonl").read_text().splitlines()]
+        best = min(records, key=lambda r: r[metric])  # the first of equal values, as the loop keeps it
+        extra = read_header(tmp_path / metric / "best.gjm")["extra"]
+        assert extra["step"] == best["step"] and extra[metric] == best[metric]
+        picked[metric] = best["step"]
+    assert picked["val_nll"] != picked["recon_err_mean"], picked
     with pytest.raises(ValueError, match="checkpoint_metric must be one of"):
         TrainConfig(checkpoint_metric="val_rec")
 
