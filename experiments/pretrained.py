@@ -192,7 +192,10 @@ def card(name: str, args: argparse.Namespace) -> None:
         **{k: _summary(v) for k, v in dist.items() if not k.endswith("_traj")},
     }
     log = [json.loads(line) for line in (PRETRAINED_DIR / f"{name}.log.jsonl").read_text().splitlines() if line]
-    best = next(r for r in log if r["step"] == extra["step"])  # the shipped step's evaluation
+    best = next((r for r in log if r["step"] == extra["step"]), None)  # the shipped step's evaluation
+    if best is None:
+        raise SystemExit(f"{name}.log.jsonl has no evaluation at the shipped step {extra['step']}: "
+                         f"install the model and its log from the same run")  # fmt: skip
     card_json = {"figures": figures, "best_validation": best, "steps_trained": log[-1]["step"],
                  "train_seconds": log[-1]["seconds"], "config": header["config"], "recipe": extra["recipe"],
                  "train_config": extra["train_config"], "data": {k: meta[k] for k in meta}}  # fmt: skip
