@@ -4,9 +4,10 @@
     python benchmarks/decode_breakdown.py --variant no-gather --batch 1024
     python benchmarks/decode_breakdown.py --batch 32 --map 0          # lax.map over goals, not vmap
 
-Variants (run each in its own process: the compiled program is cached per function): ``base``;
-``ancestry`` (the same search with the ancestry cache layout, ``cache.ANCESTRY_CACHE``: caches
-written in place and read through a per-beam ancestor table, meant for GPUs); ``no-gather``
+Variants (run each in its own process: the compiled program is cached per function): ``base``
+(the gathered cache layout, on any backend); ``ancestry`` (the same search with the ancestry cache
+layout, ``cache.ANCESTRY_CACHE``: caches written in place and read through a per-beam ancestor
+table, the GPU default); ``no-gather``
 (the parents' caches are not gathered: every beam keeps its own); ``no-decode`` (the decoder
 step is replaced by a constant-velocity guess, cache untouched); ``no-score`` (candidates are
 drawn without truncation, via points or obstacle terms). The differences to ``base`` bound each
@@ -31,11 +32,10 @@ VARIANTS = ("base", "ancestry", "no-gather", "no-decode", "no-score")
 
 
 def _remove(variant: str) -> None:
-    if variant == "ancestry":
-        import guided_jax.decode.cache as cache
+    import guided_jax.decode.cache as cache
 
-        cache.ANCESTRY_CACHE = True
-    elif variant == "no-gather":
+    cache.ANCESTRY_CACHE = variant == "ancestry"  # every other variant: the gathered layout, on any backend
+    if variant == "no-gather":
         decode = beam.decode_beams
         beam.decode_beams = lambda decoder, cache, tokens, parent=None: decode(decoder, cache, tokens)
     elif variant == "no-decode":

@@ -334,8 +334,10 @@ def test_ancestry_cache_layout_generates_the_same_trajectories(model, search, mo
         )
         return one, many
 
-    default = run()
     try:
+        monkeypatch.setattr(cache_module, "ANCESTRY_CACHE", False)  # the gathered layout, on any backend
+        jax.clear_caches()
+        default = run()
         monkeypatch.setattr(cache_module, "ANCESTRY_CACHE", True)
         jax.clear_caches()  # the layout is read when the program is traced
         ancestry = run()

@@ -56,10 +56,11 @@ class DecoderCache(NamedTuple):
 # keys and values through it (multiply-and-reduce that XLA GPU can fuse with the gather), so
 # no cache array is copied per step. The default layout gathers and copies every cache array
 # per step, ~1.7 GB per step at 1,024 problems x 25 beams (benchmarks/RESULTS.md). On this CPU
-# the ancestry layout is slower (row gathers; micro-benchmark 19-25 against 12-15 ms).
-# False: off; True: on; None: on GPUs. Read when beams are tiled (``tile_beams``), i.e. when a
+# the ancestry layout is slower (row gathers; micro-benchmark 19-25 against 12-15 ms); on an
+# H200, vmapped over 1,024 problems, it is 2.3x faster (69 against 156 ms, RESULTS.md).
+# False: off; True: on; None (the default): on GPUs. Read when beams are tiled (``tile_beams``), i.e. when a
 # program is traced: set it before the first call (a compiled program keeps its layout).
-ANCESTRY_CACHE: bool | None = False
+ANCESTRY_CACHE: bool | None = None
 
 
 def _ancestry() -> bool:
