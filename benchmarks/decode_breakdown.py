@@ -7,7 +7,9 @@
 Variants (run each in its own process: the compiled program is cached per function): ``base``
 (the gathered cache layout, on any backend); ``ancestry`` (the same search with the ancestry cache
 layout, ``cache.ANCESTRY_CACHE``: caches written in place and read through a per-beam ancestor
-table, the GPU default); ``no-gather``
+table, the GPU default); ``ancestry-prefix`` (that layout, attention reading only the first
+16, 32, 48 or 64 positions, the fewest that hold the history: a ``lax.switch`` on the position);
+``no-gather``
 (the parents' caches are not gathered: every beam keeps its own); ``no-decode`` (the decoder
 step is replaced by a constant-velocity guess, cache untouched); ``no-score`` (candidates are
 drawn without truncation, via points or obstacle terms). The differences to ``base`` bound each
@@ -18,6 +20,7 @@ weights (speed does not depend on them), beam 25 with 3 sphere obstacles, T = 64
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 
 import jax
@@ -28,14 +31,26 @@ from decode_problem import batch_of_goals, decode_problem  # benchmarks/ is on s
 import guided_jax.decode.beam as beam
 from guided_jax.decode import generate
 
-VARIANTS = ("base", "ancestry", "no-gather", "no-decode", "no-score")
+VARIANTS = ("base", "ancestry", "ancestry-prefix", "no-gather", "no-decode", "no-score")
+PREFIX_CHUNK = 16  # ancestry-prefix: attention reads the first 16, 32, ... positions, the fewest that hold 0..p
 
 
 def _remove(variant: str) -> None:
     import guided_jax.decode.cache as cache
 
-    cache.ANCESTRY_CACHE = variant == "ancestry"  # every other variant: the gathered layout, on any backend
-    if variant == "no-gather":
+    cache.ANCESTRY_CACHE = variant.startswith("ancestry")  # every other variant: the gathered layout
+    if variant == "ancestry-prefix":
+        full = cache._self_attention_ancestry
+
+        def prefix_attention(block, h, x, keys, values, ancestors, p):
+            size = keys.shape[0]
+            lengths = [min(n, size) for n in range(PREFIX_CHUNK, size + PREFIX_CHUNK, PREFIX_CHUNK)]
+            branches = [functools.partial(lambda n: full(block, h, x, keys[:n], values[:n], ancestors[:, :n], p), n)
+                        for n in lengths]  # fmt: skip
+            return jax.lax.switch(jnp.minimum(p // PREFIX_CHUNK, len(branches) - 1), branches)
+
+        cache._self_attention_ancestry = prefix_attention
+    elif variant == "no-gather":
         decode = beam.decode_beams
         beam.decode_beams = lambda decoder, cache, tokens, parent=None: decode(decoder, cache, tokens)
     elif variant == "no-decode":
