@@ -9,7 +9,8 @@ Variants (run each in its own process: the compiled program is cached per functi
 layout, ``cache.ANCESTRY_CACHE``: caches written in place and read through a per-beam ancestor
 table, the GPU default); ``ancestry-prefix`` (that layout, attention reading only the first
 16, 32, 48 or 64 positions, the fewest that hold the history: a ``lax.switch`` on the position);
-``no-gather``
+``ancestry-bf16`` (that layout with the self-attention keys and values stored in bfloat16: half
+the bytes read per step; rounds the results); ``no-gather``
 (the parents' caches are not gathered: every beam keeps its own); ``no-decode`` (the decoder
 step is replaced by a constant-velocity guess, cache untouched); ``no-score`` (candidates are
 drawn without truncation, via points or obstacle terms). The differences to ``base`` bound each
@@ -31,7 +32,7 @@ from decode_problem import batch_of_goals, decode_problem  # benchmarks/ is on s
 import guided_jax.decode.beam as beam
 from guided_jax.decode import generate
 
-VARIANTS = ("base", "ancestry", "ancestry-prefix", "no-gather", "no-decode", "no-score")
+VARIANTS = ("base", "ancestry", "ancestry-prefix", "ancestry-bf16", "no-gather", "no-decode", "no-score")
 PREFIX_CHUNK = 16  # ancestry-prefix: attention reads the first 16, 32, ... positions, the fewest that hold 0..p
 
 
@@ -50,6 +51,15 @@ def _remove(variant: str) -> None:
             return jax.lax.switch(jnp.minimum(p // PREFIX_CHUNK, len(branches) - 1), branches)
 
         cache._self_attention_ancestry = prefix_attention
+    elif variant == "ancestry-bf16":
+        tile = beam.tile_beams
+
+        def bf16_cache(one, beams):
+            tiled = tile(one, beams)
+            narrow = lambda arrays: tuple(a.astype(jnp.bfloat16) for a in arrays)  # noqa: E731
+            return tiled._replace(keys=narrow(tiled.keys), values=narrow(tiled.values))
+
+        beam.tile_beams = bf16_cache
     elif variant == "no-gather":
         decode = beam.decode_beams
         beam.decode_beams = lambda decoder, cache, tokens, parent=None: decode(decoder, cache, tokens)

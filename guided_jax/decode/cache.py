@@ -159,6 +159,7 @@ def _advance(decoder: Decoder, cache: DecoderCache, token, time, parent=None):
         kv = block.attention.key_value(x).reshape(*x.shape[:-1], 2, block.attention.heads, -1)
         if ancestors is not None:
             at = (p,) + (0,) * (keys[i].ndim - 1)
+            kv = kv.astype(keys[i].dtype)  # float32; a narrower cache (benchmarks) stores rounded rows
             keys[i] = jax.lax.dynamic_update_slice(keys[i], kv[None, ..., 0, :, :], at)
             values[i] = jax.lax.dynamic_update_slice(values[i], kv[None, ..., 1, :, :], at)
             h = _self_attention_ancestry(block, h, x, keys[i], values[i], ancestors, p)
