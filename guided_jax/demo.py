@@ -31,6 +31,7 @@ SAMPLE_INTERVAL = EpisodeConfig().sample_interval  # s between setpoints (0.05),
 VELOCITY_BOUND, ACCELERATION_BOUND = 0.05, 0.02  # m per step and per step² (paper Table I)
 VIA_OFFSET = 0.10  # m off the unguided path, half way along it
 OBSTACLE_RADIUS = 0.05  # m
+IK_TOLERANCE = 0.005  # m: an IK solution further than this from the path is reported as a miss
 OBSTACLE_FRACTIONS = (1 / 3, 2 / 3)  # where spheres sit on the unguided path, as fractions of its length
 BEAM_SIZE, BEAM_TEMPERATURE = 25, 2.0
 SHAPES = dict(max_via=1, max_obstacles=len(OBSTACLE_FRACTIONS))  # one shape: every scenario shares a compilation
@@ -345,6 +346,10 @@ def summary_table(results: dict) -> str:
             f"{mm('min_obstacle_clearance_m', 1)} mm; bare PD targets lag: max {mm('bare_pd_max_error_m', 0)} mm, "
             f"RMS {mm('bare_pd_rms_error_m', 0)} mm"
         )
+        if ex["max_ik_error_m"] is not None and ex["max_ik_error_m"] > IK_TOLERANCE:
+            text.append(f"the IK missed the path by up to {mm('max_ik_error_m', 0)} mm (tolerance "
+                        f"{1e3 * IK_TOLERANCE:.0f} mm): the path leaves the Panda's reach or the solver lost it, "
+                        f"so the robot did not execute the planned path")  # fmt: skip
         if not ex["stable"]:
             text.append("the simulation went unstable (a jump between IK branches); later samples are missing")
         elif ex["joint_speed_limits_rad_s"]:

@@ -35,6 +35,17 @@ def test_demo_runs_end_to_end_and_writes_its_files(tmp_path):
     assert all(name in table for name in rows) and "tracking error" in table
 
 
+def test_summary_names_an_ik_miss():
+    """An execution whose IK could not follow the path says so, with the size of the miss."""
+    execution = dict(scenario="obstacles, beam 25", max_error_m=0.9, rms_error_m=0.4, max_ik_error_m=1.127,
+                     ik_restarts=0, stable=True, min_obstacle_clearance_m=0.1, bare_pd_max_error_m=1.1,
+                     bare_pd_rms_error_m=0.6, peak_joint_speed_rad_s=[1.0], joint_speed_limits_rad_s=[2.0])  # fmt: skip
+    missed = summary_table({"scenarios": [], "execution": execution})
+    assert "the IK missed the path by up to 1127 mm" in missed
+    followed = summary_table({"scenarios": [], "execution": {**execution, "max_ik_error_m": 1e-5}})
+    assert "missed" not in followed and "peak joint speed: 0.50 x" in followed
+
+
 def test_constraints_are_placed_against_the_unguided_path():
     t = np.linspace(0, 1, 64)[:, None]
     path = np.hstack([t, 0.3 * np.sin(np.pi * t), 0.2 * t])  # bulges 0.3 m in y beyond start and goal
