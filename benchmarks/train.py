@@ -30,6 +30,7 @@ import time
 
 import equinox as eqx
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -57,6 +58,31 @@ def make_step(optimizer: optax.GradientTransformation, n_rec: int, n_kl: int):
         return eqx.apply_updates(cvae, updates), opt_state, loss
 
     return step
+
+
+def make_flat_step(optimizer: optax.GradientTransformation, n_rec: int, n_kl: int, cvae):
+    """:func:`make_step` over one flat parameter vector: ``(flat, opt_state, x, key) -> (flat,
+    opt_state, loss)`` and ``unflatten(flat) -> cvae``. The optimiser's update and the parameter
+    addition are then a few kernels over 64k floats instead of several per parameter array
+    (~900 ops per step on this CPU), which matters where each kernel launch costs microseconds."""
+    params, static = eqx.partition(cvae, eqx.is_array)
+    flat, unravel = jax.flatten_util.ravel_pytree(params)
+    unflatten = lambda f: eqx.combine(unravel(f), static)  # noqa: E731
+
+    def loss_fn(f, x, key):
+        model = unflatten(f)
+        keys = jax.random.split(key, x.shape[0])
+        rec, kl = jax.vmap(lambda xi, ki: elbo_terms(model, xi, key=ki))(x, keys)
+        rec, kl = rec.mean(), kl.mean()
+        return rec * n_rec + kl * n_kl
+
+    @jax.jit
+    def step(f, opt_state, x, key):
+        loss, grads = jax.value_and_grad(loss_fn)(f, x, key)
+        updates, opt_state = optimizer.update(grads, opt_state, f)
+        return f + updates, opt_state, loss
+
+    return step, flat, unflatten
 
 
 def cast(tree, dtype):
@@ -101,6 +127,8 @@ def main() -> None:
     parser.add_argument("--dtype", default="float32", choices=["float32"])
     parser.add_argument("--seed", type=int, default=0)
     add_attention_options(parser)
+    parser.add_argument("--flat-params", action="store_true",
+                        help="ours trains one flat parameter vector (make_flat_step); the reference as is")  # fmt: skip
     parser.add_argument("--json", default="benchmarks/out/train.json")
     args = parser.parse_args()
     if args.steps < 1 or args.batch < 1:
@@ -140,8 +168,12 @@ def main() -> None:
     n_rec, n_kl = (args.horizon - 2) * config.data_dim, config.num_latents * config.latent_dim
     state, step_fns, times, losses = {}, {}, {}, {}
     for name, model in models.items():
-        state[name] = (model, optimizer.init(eqx.filter(model, eqx.is_array)))
-        step_fns[name] = make_step(optimizer, n_rec, n_kl)  # separate compiled functions
+        if name == "ours" and args.flat_params:
+            step_fns[name], flat, _ = make_flat_step(optimizer, n_rec, n_kl, model)
+            state[name] = (flat, optimizer.init(flat))
+        else:
+            state[name] = (model, optimizer.init(eqx.filter(model, eqx.is_array)))
+            step_fns[name] = make_step(optimizer, n_rec, n_kl)  # separate compiled functions
         times[name], losses[name] = [], []
 
     def run_step(name, i):
@@ -183,7 +215,8 @@ def main() -> None:
     print(f"wrote {args.json}")
 
     print(f"\n{args.config} config, batch {args.batch} x {args.horizon} x {args.data_dim}, {args.dtype}, "
-          f"{jax.default_backend()} ({devices[0]}), median of {args.steps} steps")  # fmt: skip
+          f"{jax.default_backend()} ({devices[0]}), median of {args.steps} steps"
+          f"{', ours on one flat parameter vector' if args.flat_params else ''}")  # fmt: skip
     print(
         f"{'model':10s} {'params':>8s} {'compile s':>10s} {'ms/step':>9s} {'min ms':>8s} {'traj/s':>9s} {'loss':>10s}"
     )
