@@ -1,24 +1,30 @@
 #!/usr/bin/env bash
-# The GPU benchmark set in one device call (about 8 minutes on an H100/H200, compiles included):
+# The GPU benchmark set in one device call (about 9 minutes on an H100/H200, compiles included):
 #   bash benchmarks/gpu.sh OUTDIR
-# Training throughput of ours against the eqx.nn.MultiheadAttention reference: the GPU default
-# (plain masked attention under autodiff) and the fused Pallas kernel (model/fused_attention.py,
-# not yet measured on a GPU: if it wins, set attention.FUSED_KERNEL = None, "on GPUs"); an op
-# profile of the fused step; then vmapped beam-25 decoding over 1,024 goals with one part removed
-# at a time, and with the ancestry cache layout (decode/cache.py's ANCESTRY_CACHE, not yet measured
-# on a GPU: if it wins, set it to None, "on GPUs"). Run nothing else on the machine meanwhile
-# (simulating a dataset on its cores slowed both models ~1.8x in session 5). Each command has its
-# own time limit so that one failure or hang leaves the rest measured. The paper-config plateau run is benchmarks/gpu_plateau.sh.
+# In order of what is least known (benchmarks/RESULTS.md, session 11):
+# 1. vmapped beam-25 decoding over 1,024 goals: the ancestry cache layout (the GPU default since
+#    session 11: 14,841 trajectories/s on an H200) against two variants of it, ancestry-prefix
+#    (attention reads only the positions written so far, by 16s) and ancestry-bf16 (keys/values in
+#    bfloat16); if one wins, move it into decode/cache.py with a test against the float32 layout;
+# 2. an op profile of the training step (where its 24.7 ms go on a GPU: kernels or launch gaps);
+# 3. training throughput against the eqx.nn.MultiheadAttention reference, with ours on one flat
+#    parameter vector (--flat-params: the optimiser's update as a few kernels) and as the library
+#    trains (per-array optimiser state); if flat wins clearly, adopt optax.flatten in train/loop.py;
+# 4. the public rows of benchmarks/decode.py (stream_step, generate, naive, batched) with the
+#    ancestry default.
+# Run nothing else on the machine meanwhile (simulating a dataset on its cores slowed both models
+# ~1.8x in session 5). Each command has its own time limit so that one failure or hang leaves the
+# rest measured. The paper-config plateau run is benchmarks/gpu_plateau.sh.
 set -uo pipefail
 out=${1:?usage: benchmarks/gpu.sh OUTDIR}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 log="$out/log.txt"
 (nvidia-smi --query-gpu=name --format=csv,noheader; python3 -c "import jax; print('jax', jax.__version__)") | tee "$log"
-timeout 150 python3 benchmarks/train.py --steps 20 --fused-kernel on --json "$out/train_fused.json" 2>&1 | tail -9 | tee -a "$log"
-timeout 120 python3 benchmarks/train.py --steps 20 --json "$out/train_gpu_form.json" 2>&1 | tail -3 | tee -a "$log"
-timeout 90 python3 benchmarks/profile_ops.py train --fused-kernel on --out "$out/profile_train_fused" --top 40 2>&1 \
-  | tail -41 | tee -a "$log"
-for variant in base ancestry no-gather no-decode no-score; do
+for variant in ancestry ancestry-prefix ancestry-bf16; do
   timeout 70 python3 benchmarks/decode_breakdown.py --variant "$variant" --batch 1024 --repeat 5 2>&1 | tail -1 | tee -a "$log"
 done
+timeout 120 python3 benchmarks/profile_ops.py train --out "$out/profile_train" --top 40 2>&1 | tail -41 | tee -a "$log"
+timeout 120 python3 benchmarks/train.py --steps 20 --flat-params --json "$out/train_flat.json" 2>&1 | tail -4 | tee -a "$log"
+timeout 120 python3 benchmarks/train.py --steps 20 --json "$out/train_gpu_form.json" 2>&1 | tail -4 | tee -a "$log"
+timeout 200 python3 benchmarks/decode.py --batch 1024 --repeat 10 --json "$out/decode_gpu.json" 2>&1 | tail -14 | tee -a "$log"
