@@ -79,7 +79,8 @@ CAUSAL_BLOCK: int | None = None  # queries per block of causal_attend; None: 16 
 CPU_CAUSAL_BLOCK = 16  # measured on CPU: 16 and 8 alike, 32 slower
 # One Pallas kernel per (example, head), forward and backward (``fused_attention``): the
 # (H, n, s) tensors never reach memory. False: off; True: on (on a non-GPU backend in Pallas'
-# interpreter, for tests); None: on GPUs.
+# interpreter, for tests); None: on GPUs. Off by default: on an H200 it trained the paper config
+# 1.18x faster than the eqx reference (session 11), no better than the plain form's 1.17x.
 FUSED_KERNEL: bool | None = False
 
 
