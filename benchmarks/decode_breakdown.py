@@ -21,7 +21,6 @@ weights (speed does not depend on them), beam 25 with 3 sphere obstacles, T = 64
 from __future__ import annotations
 
 import argparse
-import functools
 import time
 
 import jax
@@ -46,9 +45,8 @@ def _remove(variant: str) -> None:
         def prefix_attention(block, h, x, keys, values, ancestors, p):
             size = keys.shape[0]
             lengths = [min(n, size) for n in range(PREFIX_CHUNK, size + PREFIX_CHUNK, PREFIX_CHUNK)]
-            branches = [functools.partial(lambda n: full(block, h, x, keys[:n], values[:n], ancestors[:, :n], p), n)
-                        for n in lengths]  # fmt: skip
-            return jax.lax.switch(jnp.minimum(p // PREFIX_CHUNK, len(branches) - 1), branches)
+            branches = [lambda n=n: full(block, h, x, keys[:n], values[:n], ancestors[:, :n], p) for n in lengths]
+            return jax.lax.switch(p // PREFIX_CHUNK, branches)  # switch clamps the index to the last branch
 
         cache._self_attention_ancestry = prefix_attention
     elif variant == "ancestry-bf16":

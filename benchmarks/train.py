@@ -42,18 +42,20 @@ from guided_jax.train.losses import elbo_terms
 WARMUP = 3
 
 
+def elbo_loss(cvae, x, key, n_rec: int, n_kl: int):
+    """``(rec * n_rec + kl * n_kl, (rec, kl))`` of the batch ``x`` (B, T, d), per-trajectory keys from ``key``."""
+    keys = jax.random.split(key, x.shape[0])
+    rec, kl = jax.vmap(lambda xi, ki: elbo_terms(cvae, xi, key=ki))(x, keys)
+    rec, kl = rec.mean(), kl.mean()
+    return rec * n_rec + kl * n_kl, (rec, kl)
+
+
 def make_step(optimizer: optax.GradientTransformation, n_rec: int, n_kl: int):
     """``(cvae, opt_state, x, key) -> (cvae, opt_state, loss)``, one compiled optimisation step."""
 
-    def loss_fn(cvae, x, key):
-        keys = jax.random.split(key, x.shape[0])
-        rec, kl = jax.vmap(lambda xi, ki: elbo_terms(cvae, xi, key=ki))(x, keys)
-        rec, kl = rec.mean(), kl.mean()
-        return rec * n_rec + kl * n_kl, (rec, kl)
-
     @eqx.filter_jit
     def step(cvae, opt_state, x, key):
-        (loss, _), grads = eqx.filter_value_and_grad(loss_fn, has_aux=True)(cvae, x, key)
+        (loss, _), grads = eqx.filter_value_and_grad(elbo_loss, has_aux=True)(cvae, x, key, n_rec, n_kl)
         updates, opt_state = optimizer.update(grads, opt_state, eqx.filter(cvae, eqx.is_array))
         return eqx.apply_updates(cvae, updates), opt_state, loss
 
@@ -61,28 +63,21 @@ def make_step(optimizer: optax.GradientTransformation, n_rec: int, n_kl: int):
 
 
 def make_flat_step(optimizer: optax.GradientTransformation, n_rec: int, n_kl: int, cvae):
-    """:func:`make_step` over one flat parameter vector: ``(flat, opt_state, x, key) -> (flat,
-    opt_state, loss)`` and ``unflatten(flat) -> cvae``. The optimiser's update and the parameter
+    """:func:`make_step` over one flat parameter vector: ``(step, flat)`` with ``step(flat,
+    opt_state, x, key) -> (flat, opt_state, loss)``. The optimiser's update and the parameter
     addition are then a few kernels over 64k floats instead of several per parameter array
     (~900 ops per step on this CPU), which matters where each kernel launch costs microseconds."""
     params, static = eqx.partition(cvae, eqx.is_array)
     flat, unravel = jax.flatten_util.ravel_pytree(params)
-    unflatten = lambda f: eqx.combine(unravel(f), static)  # noqa: E731
-
-    def loss_fn(f, x, key):
-        model = unflatten(f)
-        keys = jax.random.split(key, x.shape[0])
-        rec, kl = jax.vmap(lambda xi, ki: elbo_terms(model, xi, key=ki))(x, keys)
-        rec, kl = rec.mean(), kl.mean()
-        return rec * n_rec + kl * n_kl
 
     @jax.jit
     def step(f, opt_state, x, key):
-        loss, grads = jax.value_and_grad(loss_fn)(f, x, key)
+        loss_of_flat = lambda f: elbo_loss(eqx.combine(unravel(f), static), x, key, n_rec, n_kl)[0]  # noqa: E731
+        loss, grads = jax.value_and_grad(loss_of_flat)(f)
         updates, opt_state = optimizer.update(grads, opt_state, f)
         return f + updates, opt_state, loss
 
-    return step, flat, unflatten
+    return step, flat
 
 
 def cast(tree, dtype):
@@ -169,7 +164,7 @@ def main() -> None:
     state, step_fns, times, losses = {}, {}, {}, {}
     for name, model in models.items():
         if name == "ours" and args.flat_params:
-            step_fns[name], flat, _ = make_flat_step(optimizer, n_rec, n_kl, model)
+            step_fns[name], flat = make_flat_step(optimizer, n_rec, n_kl, model)
             state[name] = (flat, optimizer.init(flat))
         else:
             state[name] = (model, optimizer.init(eqx.filter(model, eqx.is_array)))
