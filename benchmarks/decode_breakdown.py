@@ -10,7 +10,7 @@ layout, ``cache.ANCESTRY_CACHE``: caches written in place and read through a per
 table, the GPU default); ``ancestry-prefix`` (that layout, attention reading only the first
 16, 32, 48 or 64 positions, the fewest that hold the history: a ``lax.switch`` on the position);
 ``ancestry-bf16`` (that layout with the self-attention keys and values stored in bfloat16: half
-the bytes read per step; rounds the results); ``no-gather``
+the bytes read per step; rounds the results); ``ancestry-prefix-bf16`` (both); ``no-gather``
 (the parents' caches are not gathered: every beam keeps its own); ``no-decode`` (the decoder
 step is replaced by a constant-velocity guess, cache untouched); ``no-score`` (candidates are
 drawn without truncation, via points or obstacle terms). The differences to ``base`` bound each
@@ -31,7 +31,9 @@ from decode_problem import batch_of_goals, decode_problem  # benchmarks/ is on s
 import guided_jax.decode.beam as beam
 from guided_jax.decode import generate
 
-VARIANTS = ("base", "ancestry", "ancestry-prefix", "ancestry-bf16", "no-gather", "no-decode", "no-score")
+VARIANTS = (
+    "base", "ancestry", "ancestry-prefix", "ancestry-bf16", "ancestry-prefix-bf16", "no-gather", "no-decode", "no-score"
+)  # fmt: skip
 PREFIX_CHUNK = 16  # ancestry-prefix: attention reads the first 16, 32, ... positions, the fewest that hold 0..p
 
 
@@ -39,7 +41,7 @@ def _remove(variant: str) -> None:
     import guided_jax.decode.cache as cache
 
     cache.ANCESTRY_CACHE = variant.startswith("ancestry")  # every other variant: the gathered layout
-    if variant == "ancestry-prefix":
+    if variant.startswith("ancestry-prefix"):
         full = cache._self_attention_ancestry
 
         def prefix_attention(block, h, x, keys, values, ancestors, p):
@@ -49,7 +51,7 @@ def _remove(variant: str) -> None:
             return jax.lax.switch(p // PREFIX_CHUNK, branches)  # switch clamps the index to the last branch
 
         cache._self_attention_ancestry = prefix_attention
-    elif variant == "ancestry-bf16":
+    if variant.endswith("bf16"):
         tile = beam.tile_beams
 
         def bf16_cache(one, beams):
@@ -58,7 +60,7 @@ def _remove(variant: str) -> None:
             return tiled._replace(keys=narrow(tiled.keys), values=narrow(tiled.values))
 
         beam.tile_beams = bf16_cache
-    elif variant == "no-gather":
+    if variant == "no-gather":
         decode = beam.decode_beams
         beam.decode_beams = lambda decoder, cache, tokens, parent=None: decode(decoder, cache, tokens)
     elif variant == "no-decode":
