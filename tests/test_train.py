@@ -25,6 +25,7 @@ from guided_jax.train import (
     update_multipliers,
 )
 from guided_jax.train.evaluate import greedy_decode
+from guided_jax.train.losses import beta_weighted
 from guided_jax.train.loop import learning_rate
 
 FAST = dict(eval_size=4, batch_size=8, learning_rate=3e-3)
@@ -53,6 +54,23 @@ def test_gaussian_nll_and_kl_closed_forms():
     z = 1.0 + 2.0 * jax.random.normal(jax.random.key(0), (200_000,))
     mc = jnp.mean(gaussian_nll(z, 0.0, 1.0) - gaussian_nll(z, 1.0, 2.0))
     assert float(mc) == pytest.approx(expected, abs=0.02)
+
+
+def test_beta_nll_keeps_the_value_and_reweights_the_mean_gradient():
+    x = jax.random.normal(jax.random.key(0), (6, 3))
+    mean, std = jax.random.normal(jax.random.key(1), (6, 3)), jnp.exp(jax.random.normal(jax.random.key(2), (6, 3)))
+
+    def loss(mean, beta):
+        return beta_weighted(gaussian_nll(x, mean, std), std, beta)
+
+    nll = float(gaussian_nll(x, mean, std).mean())
+    for beta in (0.0, 0.5, 1.0):
+        assert float(loss(mean, beta)) == pytest.approx(nll, rel=1e-6)  # the value is the NLL's
+    np.testing.assert_allclose(jax.grad(loss)(mean, 0.0), (mean - x) / std**2 / x.size, rtol=1e-5)
+    # beta 1: the squared error's gradient, the weights normalised to mean 1
+    np.testing.assert_allclose(jax.grad(loss)(mean, 1.0), (mean - x) / jnp.sum(std**2), rtol=1e-5)
+    with pytest.raises(ValueError, match="nll_beta must be in"):
+        TrainConfig(nll_beta=1.5)
 
 
 def test_violated_constraint_raises_its_multiplier():

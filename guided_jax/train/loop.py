@@ -57,6 +57,9 @@ class TrainConfig:
     mixup: bool | None = None  # on for joint data
     mixup_alpha: float = 0.4
     input_noise: float = 0.0  # std of the perturbation of decoder inputs (normalised units)
+    # beta of the beta-NLL: the reconstruction gradient weighted by std**(2 beta) (losses.beta_weighted);
+    # 0 is the paper's Gaussian NLL
+    nll_beta: float = 0.0
     eval_every: int = 500
     eval_size: int = 256  # validation trajectories decoded autoregressively for the error
     # what picks best.gjm, lowest wins: "val_nll" (rec + KL, nats per trajectory) or
@@ -76,6 +79,8 @@ class TrainConfig:
             raise ValueError(f"learning_rate must be positive, got {self.learning_rate}")
         if self.lr_schedule not in ("constant", "cosine"):
             raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
+        if not 0 <= self.nll_beta <= 1:
+            raise ValueError(f"nll_beta must be in [0, 1], got {self.nll_beta}")
         if not 0 <= self.lr_final_fraction <= 1:
             raise ValueError(f"lr_final_fraction must be in [0, 1], got {self.lr_final_fraction}")
         if self.checkpoint_metric not in CHECKPOINT_METRICS:
@@ -137,7 +142,9 @@ def make_train_step(cfg: TrainConfig, train_x: jax.Array, mesh: Mesh | None = No
 
     def loss_fn(cvae, lam, x, key):
         keys = jax.random.split(key, x.shape[0])
-        rec, kl = jax.vmap(lambda xi, ki: elbo_terms(cvae, xi, key=ki, input_noise=cfg.input_noise))(x, keys)
+        rec, kl = jax.vmap(
+            lambda xi, ki: elbo_terms(cvae, xi, key=ki, input_noise=cfg.input_noise, nll_beta=cfg.nll_beta)
+        )(x, keys)
         rec, kl = rec.mean(), kl.mean()
         c = cvae.config
         n_rec, n_kl = (x.shape[1] - 2) * c.data_dim, c.num_latents * c.latent_dim

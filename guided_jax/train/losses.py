@@ -24,8 +24,24 @@ def kl_diag_gaussians(mean_q, std_q, mean_p, std_p) -> Float[Array, "..."]:
     return 0.5 * (var_ratio + jnp.square((mean_q - mean_p) / std_p) - 1.0 - jnp.log(var_ratio))
 
 
+def beta_weighted(nll: Float[Array, "..."], std: Float[Array, "..."], beta: float) -> Array:
+    """The mean of ``nll`` whose gradient is that of the beta-NLL (Seitzer et al., ICLR 2022).
+
+    The Gaussian NLL's gradient in the mean is ``(mean - x) / std²``: samples the model finds
+    hard (large ``std``) pull the mean least. Weighting each element by ``stop_gradient(std)**(2
+    beta)`` (normalised to mean 1 over the elements) moves that towards the squared error's (beta
+    1). The value returned is the plain mean NLL, so the reported reconstruction term and its
+    constraint threshold keep their meaning; only the gradient changes. ``beta = 0``: the NLL.
+    """
+    if not beta:
+        return nll.mean()
+    weight = jax.lax.stop_gradient(jnp.power(std, 2 * beta))
+    weighted = (weight * nll).mean() / weight.mean()
+    return jax.lax.stop_gradient(nll.mean() - weighted) + weighted
+
+
 def elbo_terms(
-    cvae: CVAE, x: Float[Array, "T d"], *, key: PRNGKeyArray, input_noise: float = 0.0
+    cvae: CVAE, x: Float[Array, "T d"], *, key: PRNGKeyArray, input_noise: float = 0.0, nll_beta: float = 0.0
 ) -> tuple[Array, Array]:
     """Reconstruction NLL of ``x_2..x_T-1`` and KL(q || p) for one normalised trajectory.
 
@@ -33,7 +49,8 @@ def elbo_terms(
     do not depend on T, d, K or m; multiply by the element counts for the totals.
     ``input_noise`` (normalised units) perturbs the decoder's input samples ``x_2..x_T-2``
     (not its targets, the endpoints or the encoders), so it learns to steer back onto the data
-    after its own errors, as it must when decoding autoregressively.
+    after its own errors, as it must when decoding autoregressively. ``nll_beta`` reweights the
+    reconstruction term's gradient (:func:`beta_weighted`), not its value.
     """
     k_z, k_noise = jax.random.split(key)
     mean_q, std_q = cvae.posterior(x)
@@ -44,6 +61,6 @@ def elbo_terms(
         noise = input_noise * jax.random.normal(k_noise, x.shape)
         inputs = x + noise.at[0].set(0.0).at[-1].set(0.0)
     mean_x, std_x = cvae.teacher_forced(x, z, inputs=inputs)
-    rec = gaussian_nll(x[1:-1], mean_x, std_x).mean()
+    rec = beta_weighted(gaussian_nll(x[1:-1], mean_x, std_x), std_x, nll_beta)
     kl = kl_diag_gaussians(mean_q, std_q, mean_p, std_p).mean()
     return rec, kl
