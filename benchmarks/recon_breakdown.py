@@ -7,7 +7,8 @@ On the test split (``Dataset.split()``'s default, as the recipes use) of an end-
 (cm): the posterior-mean reconstruction error (the model card's measure) and its quantiles; its
 mean by time step next to the data's step length; the error with timing removed (distance of
 each reconstructed point to the original polyline); the error by path curvature (path length
-over chord); and the teacher-forced one-step error with the posterior's and the prior's mean
+over chord); the error of episodes with and without a via point, and by how many sample intervals
+the via point was the PD target; and the teacher-forced one-step error with the posterior's and the prior's mean
 latent, next to the decoder's predictive std.
 """
 
@@ -21,9 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from guided_jax.data import Dataset
+from guided_jax.data.episodes import EpisodeConfig, sample_episodes
 from guided_jax.metrics import posterior_reconstruction
 from guided_jax.model import load_model
 from guided_jax.pretrained import load_pretrained
+from guided_jax.robots import load_robot
 
 
 def polyline_distance(points: np.ndarray, path: np.ndarray, samples: int = 20) -> np.ndarray:
@@ -31,6 +34,20 @@ def polyline_distance(points: np.ndarray, path: np.ndarray, samples: int = 20) -
     s = np.linspace(0.0, 1.0, samples)[None, :, None]
     dense = (path[:-1, None] * (1 - s) + path[1:, None] * s).reshape(-1, 3)
     return np.min(np.linalg.norm(points[:, None] - dense[None], axis=-1), axis=1)
+
+
+def via_steps_of(data: Dataset, joints: np.ndarray) -> np.ndarray:
+    """(N,) sample intervals with a via point as the PD target (0: none) of the episodes whose
+    joint trajectories are ``joints`` (N, T, dof), found by their start among the dataset's
+    episode draws (the dataset keeps no episode index; dropped episodes shift the rest)."""
+    meta = data.metadata
+    config = EpisodeConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["episode_config"].items()})
+    draws = sample_episodes(load_robot(data.robot), config, meta["seed"], np.arange(len(data) + meta["dropped"]))
+    index = {np.round(start, 4).tobytes(): i for i, start in enumerate(draws.start)}
+    found = [index.get(np.round(q.astype(np.float64), 4).tobytes()) for q in joints[:, 0]]
+    if None in found:
+        raise SystemExit(f"{found.count(None)} test episodes not found among the dataset's draws")
+    return draws.via_steps[np.asarray(found)]
 
 
 def main() -> None:
@@ -44,7 +61,9 @@ def main() -> None:
     model = load_model(args.model) if Path(args.model).suffix == ".gjm" else load_pretrained(args.model)
     if model.space != "ee":
         raise SystemExit(f"--model: an end-effector model is needed, {args.model!r} is {model.space}")
-    test = Dataset.load(Path(args.data_dir) / f"{args.robot}.npz").split()[2].ee[: args.count]
+    data = Dataset.load(Path(args.data_dir) / f"{args.robot}.npz")
+    test_split = data.split()[2]
+    test = test_split.ee[: args.count]
     cm = lambda a: np.round(100 * np.asarray(a, np.float64), 2)  # noqa: E731  (m -> cm)
 
     post = np.asarray(jax.jit(jax.vmap(lambda x: posterior_reconstruction(model, x)))(jnp.asarray(test)))
@@ -63,6 +82,16 @@ def main() -> None:
         if pick.any():
             error = cm(per_traj[pick].mean())
             print(f"path length / chord in [{lo}, {hi}): {pick.sum()} trajectories, error {error} cm")
+
+    via = via_steps_of(data, test_split.joints[: args.count])
+    for name, pick in (("without a via point", via == 0), ("with a via point", via > 0)):
+        error, median = cm(per_traj[pick].mean()), cm(np.median(per_traj[pick]))
+        print(f"episodes {name}: {pick.sum()}, error {error} cm (median {median})")
+    for lo in range(4, int(via.max()) + 1, 4):
+        pick = (via >= lo) & (via < lo + 4)
+        error = cm(per_traj[pick].mean())
+        span = f"{lo}-{min(lo + 3, via.max())}" if lo < via.max() else f"{lo}"
+        print(f"  via point the target for {span} intervals: {pick.sum()} episodes, error {error} cm")
 
     norm, cvae = model.normalizer, model.cvae
 
