@@ -49,6 +49,7 @@ class Recipe:
     rec_threshold: float = -6.0
     input_noise: float = 0.05
     nll_beta: float = 0.0  # TrainConfig.nll_beta
+    seed: int = 0  # TrainConfig.seed: the initial weights, batches and noise
     checkpoint_metric: str = "val_nll"  # what picks the shipped step (TrainConfig.checkpoint_metric)
     model_overrides: dict = dataclasses.field(default_factory=dict)  # ModelConfig fields over `config`
     note: str = ""
@@ -142,7 +143,7 @@ def train(name: str, args: argparse.Namespace) -> None:
         steps=args.steps or recipe.steps, learning_rate=recipe.learning_rate, lr_schedule=recipe.lr_schedule,
         batch_size=recipe.batch_size,
         kl_threshold=recipe.kl_threshold, rec_threshold=recipe.rec_threshold, input_noise=recipe.input_noise,
-        nll_beta=recipe.nll_beta,
+        nll_beta=recipe.nll_beta, seed=recipe.seed,
         checkpoint_metric=recipe.checkpoint_metric, eval_every=args.eval_every,
     )  # fmt: skip
     started = time.perf_counter()
