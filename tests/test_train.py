@@ -25,8 +25,8 @@ from guided_jax.train import (
     update_multipliers,
 )
 from guided_jax.train.evaluate import greedy_decode
-from guided_jax.train.losses import beta_weighted
 from guided_jax.train.loop import learning_rate
+from guided_jax.train.losses import beta_weighted
 
 FAST = dict(eval_size=4, batch_size=8, learning_rate=3e-3)
 
@@ -212,7 +212,8 @@ def test_cli_train(tmp_path, trajectories):
     out = tmp_path / "run"
     args = ["train", "--data", str(data), "--space", "ee", "--config", "tiny", "--out", str(out), "--steps", "6",
             "--batch-size", "4", "--eval-every", "3", "--train-size", "16", "--val-size", "4", "--test-size", "4",
-            "--quiet"]  # fmt: skip
+            "--nll-beta", "0.5", "--quiet"]  # fmt: skip
     assert main(args) == 0
+    assert read_header(out / "best.gjm")["extra"]["train_config"]["nll_beta"] == 0.5
     model = load_model(out / "best.gjm")
     assert model.space == "ee" and model.robot == "panda"
