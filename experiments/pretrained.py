@@ -34,7 +34,8 @@ EPISODES, SPLIT = 24_576, DEFAULT_SPLIT  # split: train, validation, test
 
 @dataclasses.dataclass(frozen=True)
 class Recipe:
-    """Which robots a model learns from, is validated and tested on, and how it is trained."""
+    """Which robots a model learns from, is validated and tested on, and how it is trained (the
+    fields named as in ``TrainConfig`` pass to it unchanged)."""
 
     train_robots: tuple[str, ...]
     space: str
@@ -48,8 +49,8 @@ class Recipe:
     kl_threshold: float = 2.0
     rec_threshold: float = -6.0
     input_noise: float = 0.05
-    nll_beta: float = 0.0  # TrainConfig.nll_beta
-    seed: int = 0  # TrainConfig.seed: the initial weights, batches and noise
+    nll_beta: float = 0.0
+    seed: int = 0  # the initial weights, batches and noise
     checkpoint_metric: str = "val_nll"  # what picks the shipped step (TrainConfig.checkpoint_metric)
     model_overrides: dict = dataclasses.field(default_factory=dict)  # ModelConfig fields over `config`
     note: str = ""
@@ -139,13 +140,10 @@ def train(name: str, args: argparse.Namespace) -> None:
     model_config = dataclasses.replace(named_config(recipe.config, 3 if recipe.space == "ee" else 7), **model_overrides)
     run_name = name + (f"-{args.suffix}" if args.suffix else "")
     train_x, val_x, _, meta = splits(recipe, Path(args.data_dir))
-    cfg = TrainConfig(
-        steps=args.steps or recipe.steps, learning_rate=recipe.learning_rate, lr_schedule=recipe.lr_schedule,
-        batch_size=recipe.batch_size,
-        kl_threshold=recipe.kl_threshold, rec_threshold=recipe.rec_threshold, input_noise=recipe.input_noise,
-        nll_beta=recipe.nll_beta, seed=recipe.seed,
-        checkpoint_metric=recipe.checkpoint_metric, eval_every=args.eval_every,
-    )  # fmt: skip
+    # every field a recipe shares with TrainConfig (learning rate, thresholds, seed, ...) passes as it is
+    shared = ({f.name for f in dataclasses.fields(TrainConfig)} & recipe_keys) - {"steps"}
+    cfg = TrainConfig(**{k: getattr(recipe, k) for k in shared}, steps=args.steps or recipe.steps,
+                      eval_every=args.eval_every)  # fmt: skip
     started = time.perf_counter()
     run_training(
         (train_x, val_x), space=recipe.space, model_config=model_config,
