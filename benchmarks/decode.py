@@ -10,7 +10,8 @@ per whole trajectory (T = 64; beam 1, 5, 25; obstacles with beams > 1); ``naive`
 decoder that recomputes the whole prefix at every step (``train.evaluate.greedy_decode``),
 against the KV-cached mean path (``decode.mean_path``); ``batched`` is vmapped ``generate``
 over ``--batch`` goals. Median of ``--repeat`` timed calls after a compiling warm-up. JSON to
-``--json``.
+``--json``. On CPU, beams > 1 decode through the compiled step (``decode/cpu_kernel``) where it
+builds; ``--xla-decoder`` times the same rows with the decoder step as XLA ops.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from decode_problem import batch_of_goals, decode_problem  # benchmarks/ is on sys.path when run as a script
 
-from guided_jax.decode import Constraints, StreamStepper, generate, mean_path, stream_init, stream_step
+from guided_jax.decode import Constraints, StreamStepper, cache, generate, mean_path, stream_init, stream_step
 from guided_jax.model import attention
 from guided_jax.model.config import CONFIGS
 from guided_jax.train.evaluate import greedy_decode
@@ -55,9 +56,13 @@ def main() -> None:
     parser.add_argument("--json", default="benchmarks/out/decode.json")
     parser.add_argument("--sync-dispatch", action="store_true",
                         help="jax_cpu_enable_async_dispatch=False: calls run in the calling thread")  # fmt: skip
+    parser.add_argument("--xla-decoder", action="store_true",
+                        help="beam steps as XLA ops, not the compiled CPU step (cache.CPU_KERNEL = False)")  # fmt: skip
     args = parser.parse_args()
     if args.sync_dispatch:
         jax.config.update("jax_cpu_enable_async_dispatch", False)
+    if args.xla_decoder:
+        cache.CPU_KERNEL = False
 
     model, start, goal, obstacles = decode_problem(args.config, args.width)
     H = 64
@@ -126,7 +131,7 @@ def main() -> None:
     os.makedirs(os.path.dirname(args.json) or ".", exist_ok=True)
     with open(args.json, "w") as f:
         json.dump({"machine": machine, "jax": jax.__version__, "config": args.config, "width": model.config.embed_dim,
-                   "rows": rows}, f, indent=1)  # fmt: skip
+                   "cpu_kernel": cache._cpu_kernel(), "rows": rows}, f, indent=1)  # fmt: skip
     print(f"machine: {machine}; wrote {args.json}")
 
 

@@ -5,7 +5,8 @@
     python benchmarks/decode_breakdown.py --batch 32 --map 0          # lax.map over goals, not vmap
 
 Variants (run each in its own process: the compiled program is cached per function): ``base``
-(the gathered cache layout, on any backend); ``ancestry`` (the same search with the ancestry cache
+(the gathered cache layout, on any backend, the decoder step as XLA ops); ``kernel`` (the CPU
+default: each beam step one compiled call, ``decode/cpu_kernel``); ``ancestry`` (the same search with the ancestry cache
 layout, ``cache.ANCESTRY_CACHE``: caches written in place and read through a per-beam ancestor
 table, the GPU default); ``ancestry-prefix`` (that layout, attention reading only the first
 16, 32, 48 or 64 positions, the fewest that hold the history: a ``lax.switch`` on the position);
@@ -32,7 +33,8 @@ import guided_jax.decode.beam as beam
 from guided_jax.decode import generate
 
 VARIANTS = (
-    "base", "ancestry", "ancestry-prefix", "ancestry-bf16", "ancestry-prefix-bf16", "no-gather", "no-decode", "no-score"
+    "base", "kernel", "ancestry", "ancestry-prefix", "ancestry-bf16", "ancestry-prefix-bf16", "no-gather", "no-decode",
+    "no-score",
 )  # fmt: skip
 PREFIX_CHUNK = 16  # ancestry-prefix: attention reads the first 16, 32, ... positions, the fewest that hold 0..p
 
@@ -41,6 +43,7 @@ def _remove(variant: str) -> None:
     import guided_jax.decode.cache as cache
 
     cache.ANCESTRY_CACHE = variant.startswith("ancestry")  # every other variant: the gathered layout
+    cache.CPU_KERNEL = variant == "kernel"  # every other variant: XLA ops
     if variant.startswith("ancestry-prefix"):
         full = cache._self_attention_ancestry
 

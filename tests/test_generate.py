@@ -335,6 +335,7 @@ def test_ancestry_cache_layout_generates_the_same_trajectories(model, search, mo
         return one, many
 
     try:
+        monkeypatch.setattr(cache_module, "CPU_KERNEL", False)  # XLA ops (the compiled CPU step: test_cpu_kernel)
         monkeypatch.setattr(cache_module, "ANCESTRY_CACHE", False)  # the gathered layout, on any backend
         jax.clear_caches()
         default = run()

@@ -198,7 +198,7 @@ def beam_generate(
     ncons = _normalised(cons, norm.mean, norm.scale)
     cache, mean, std = init_cache(decoder, z, s, g, horizon, horizon)
     tile = lambda a: jnp.broadcast_to(a, (S, *jnp.shape(a)))  # noqa: E731
-    cache, mean, std = tile_beams(cache, S), tile(mean), tile(std)
+    cache, mean, std = tile_beams(cache, S, decoder), tile(mean), tile(std)
     x_t = x_prev = tile(s)
     score, logp = jnp.zeros(S), jnp.zeros(S)
     body = jnp.zeros((S, horizon - 2, s.shape[0]))

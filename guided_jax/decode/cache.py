@@ -49,6 +49,10 @@ class DecoderCache(NamedTuple):
     # beams in the ancestry layout (``ANCESTRY_CACHE``): keys/values are (S, B, H, dh) written in
     # place, and beam b's position s is row ``ancestors[b, s]``; None otherwise
     ancestors: Int[Array, "B S"] | None = None
+    # beams decoded by the compiled CPU step (``CPU_KERNEL``): the decoder's weights packed into
+    # one vector (``cpu_kernel.pack_decoder``); keys is then one array (S, L, 2, B, D) holding every
+    # layer's keys (0) and values (1) by position, values is empty; None otherwise
+    weights: Float[Array, " W"] | None = None
 
 
 # Beam caches in the ancestry layout: each step writes the new tokens of all beams at their
@@ -65,6 +69,23 @@ ANCESTRY_CACHE: bool | None = None
 
 def _ancestry() -> bool:
     return jax.default_backend() == "gpu" if ANCESTRY_CACHE is None else ANCESTRY_CACHE
+
+
+# Beams decoded on CPU by one compiled call per step (``decode/cpu_kernel``: the same function as
+# ``_advance`` in the ancestry layout, tested against it) instead of ~170 XLA ops. False: off;
+# True: on (an error where it cannot be built); None (the default): on CPUs where it builds. Read
+# when beams are tiled (``tile_beams``), i.e. when a program is traced.
+CPU_KERNEL: bool | None = None
+
+
+def _cpu_kernel() -> bool:
+    from guided_jax.decode import cpu_kernel
+
+    if CPU_KERNEL is None:
+        return jax.default_backend() == "cpu" and cpu_kernel.available()
+    if CPU_KERNEL and not cpu_kernel.available():
+        raise RuntimeError("CPU_KERNEL is True but the CPU beam-step kernel could not be built (see the warning)")
+    return CPU_KERNEL
 
 
 def _residual(block: ResidualAttention, h, out):
@@ -229,13 +250,22 @@ def decode_step(
 # cache several times per step (measured: generate with beam 1 took 6.1 instead of 3.2 ms).
 
 
-def tile_beams(cache: DecoderCache, beams: int) -> DecoderCache:
+def tile_beams(cache: DecoderCache, beams: int, decoder: Decoder | None = None) -> DecoderCache:
     """``beams`` copies of one cache: keys/values (beams, H, dh, S) per layer, previous (beams, d);
     in the ancestry layout (``ANCESTRY_CACHE``) keys/values (S, beams, H, dh) and ancestors
-    (beams, S); for one beam, the cache itself (no beam axis)."""
+    (beams, S); for the compiled CPU step (``CPU_KERNEL``, which needs the input-major ``decoder``)
+    keys (S, L, 2, beams, D), ancestors and the packed weights; for one beam, the cache itself."""
     if beams == 1:
         return cache
     tile = lambda a: jnp.broadcast_to(a, (beams, *a.shape))  # noqa: E731
+    if decoder is not None and _cpu_kernel():
+        from guided_jax.decode.cpu_kernel import pack_decoder
+
+        kv = jnp.stack([jnp.stack(pair) for pair in zip(cache.keys, cache.values, strict=True)])  # (L, 2, H, dh, S)
+        kv = jnp.moveaxis(kv.reshape(*kv.shape[:2], -1, kv.shape[-1]), -1, 0)  # (S, L, 2, D)
+        kv = jnp.broadcast_to(kv[:, :, :, None], (kv.shape[0], kv.shape[1], 2, beams, kv.shape[-1]))
+        return cache._replace(keys=(kv,), values=(), previous=tile(cache.previous), weights=pack_decoder(decoder),
+                              ancestors=jnp.zeros((beams, kv.shape[0]), jnp.int32))  # fmt: skip
     if _ancestry():  # (H, dh, S) -> (S, B, H, dh); every beam's history is beam 0's so far
         rows = lambda a: jnp.broadcast_to(jnp.moveaxis(a, -1, 0)[:, None], (a.shape[-1], beams, *a.shape[:-1]))  # noqa: E731
         return cache._replace(keys=jax.tree.map(rows, cache.keys), values=jax.tree.map(rows, cache.values),
@@ -268,9 +298,25 @@ def decode_beams(
     if _single(cache):
         cache, mean, std = decode_step(decoder, cache, tokens[0])
         return cache, mean[None], std[None]
+    if cache.weights is not None:
+        return _kernel_step(decoder, cache, tokens, parent)
     if parent is not None:
         cache = cache._replace(previous=cache.previous[parent])
     return _advance(decoder, cache, tokens, cache.length - 1, parent)
+
+
+def _kernel_step(decoder: Decoder, cache: DecoderCache, tokens, parent):
+    """:func:`decode_beams` by the compiled CPU step; the new keys/values written at position p."""
+    from guided_jax.decode.cpu_kernel import beam_step
+
+    p = cache.length
+    parent = jnp.arange(tokens.shape[0]) if parent is None else parent
+    mean, std, ancestors, new_kv = beam_step(
+        decoder, cache.weights, tokens, cache.previous, parent, cache.ancestors, cache.goal, p, p - 1,
+        cache.context_out, cache.context_keys, cache.context_values, cache.keys[0],
+    )  # fmt: skip
+    kv = jax.lax.dynamic_update_slice(cache.keys[0], new_kv[None], (p, 0, 0, 0, 0))
+    return cache._replace(keys=(kv,), length=p + 1, previous=tokens, ancestors=ancestors), mean, std
 
 
 def mean_path(

@@ -100,7 +100,7 @@ def cbs_generate(
     via, n_via = cons.via, cons.via.active.sum()
     cache, mean, std = init_cache(decoder, z, s, g, horizon, horizon)
     tile = lambda a: jnp.broadcast_to(a, (S, *jnp.shape(a)))  # noqa: E731
-    cache, mean, std = tile_beams(cache, S), tile(mean), tile(std)
+    cache, mean, std = tile_beams(cache, S, decoder), tile(mean), tile(std)
     x_t = x_prev = tile(s)
     score, logp = jnp.zeros(S), jnp.zeros(S)
     body = jnp.zeros((S, horizon - 2, s.shape[0]))

@@ -1,0 +1,145 @@
+"""The beam-search decoder step as one compiled CPU call (an XLA FFI custom call).
+
+XLA CPU runs a KV-cached beam step of the decoder as ~170 small ops of ~1 µs each (benchmarks/
+RESULTS.md, session 10); ``beam_step.cc`` does the same step in one call. It is compiled on
+first use with the machine's C++ compiler against the installed jaxlib's FFI headers, cached
+in ``$GUIDED_JAX_CACHE`` (default ``~/.cache/guided_jax``) under a name that hashes the source,
+jaxlib version, compiler and CPU flags, and registered with XLA. Where no compiler is found or
+the build fails, :func:`available` is False (with one warning) and decoding stays in XLA ops.
+``GUIDED_JAX_CPU_KERNEL=0`` turns the kernel off.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+SOURCE = Path(__file__).with_name("beam_step.cc")
+TARGET = "guided_jax_beam_step"
+# -fno-trapping-math lets the compiler vectorise min/max and floor (the exp); no reassociation
+FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-w", "-fno-trapping-math", "-fno-math-errno")
+if platform.machine().lower() in ("x86_64", "amd64"):
+    FLAGS += ("-mprefer-vector-width=512",)  # the dense products in 16 lanes where AVX-512 is
+
+
+def _compiler() -> str | None:
+    return os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++") or shutil.which("clang++")
+
+
+def _cpu_flags() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def library_path(compiler: str) -> Path:
+    """Where the compiled kernel for this source, jaxlib, compiler and CPU is cached."""
+    import jaxlib
+
+    digest = hashlib.sha256()
+    for part in (SOURCE.read_bytes(), jaxlib.__version__.encode(), compiler.encode(), " ".join(FLAGS).encode(),
+                 _cpu_flags().encode(), platform.machine().encode()):  # fmt: skip
+        digest.update(part)
+    root = Path(os.environ.get("GUIDED_JAX_CACHE", Path.home() / ".cache" / "guided_jax"))
+    return root / "kernels" / f"beam_step-{digest.hexdigest()[:16]}.so"
+
+
+def build(compiler: str) -> Path:
+    """Compile ``beam_step.cc`` into the cache (atomically: concurrent builds race harmlessly)."""
+    path = library_path(compiler)
+    if path.exists():
+        return path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
+        out = Path(tmp) / path.name
+        command = [compiler, *FLAGS, f"-I{jax.ffi.include_dir()}", str(SOURCE), "-o", str(out)]
+        done = subprocess.run(command, capture_output=True, text=True)
+        if done.returncode:
+            raise RuntimeError(f"compiling {SOURCE.name} failed ({' '.join(command)}):\n{done.stderr[-2000:]}")
+        os.replace(out, path)
+    return path
+
+
+@functools.cache
+def available() -> bool:
+    """Whether the kernel is built and registered with XLA (built on the first call)."""
+    if os.environ.get("GUIDED_JAX_CPU_KERNEL", "1") == "0":
+        return False
+    compiler = _compiler()
+    if compiler is None:
+        warnings.warn("no C++ compiler found: beam decoding on CPU runs as XLA ops (slower)", stacklevel=2)
+        return False
+    try:
+        library = ctypes.cdll.LoadLibrary(str(build(compiler)))
+        jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(library.GuidedJaxBeamStep), platform="cpu")
+    except (OSError, RuntimeError, AttributeError) as error:
+        warnings.warn(f"the CPU beam-step kernel is unavailable ({error}); beam decoding runs as XLA ops", stacklevel=2)
+        return False
+    return True
+
+
+def _block_parts(block, *products):
+    """A residual block's norm, then each product's weight and bias."""
+    return [block.norm.scale, block.norm.offset] + [a for p in products for a in (p.weight, p.bias)]
+
+
+def pack_decoder(decoder) -> jax.Array:
+    """Every weight of ``decoder`` as one float32 vector, products input-major (``x @ W``), in
+    the order ``beam_step.cc``'s ``read_weights`` reads them."""
+    from guided_jax.model.attention import input_major
+
+    decoder = input_major(decoder)  # a no-op on an input-major decoder
+    parts = [decoder.embed.linear.weight, decoder.embed.linear.bias, decoder.embed.positions]
+    for layer in decoder.layers:
+        sa, ca, mlp = layer.self_attention, layer.cross_attention, layer.mlp
+        parts += _block_parts(sa, sa.attention.query, sa.attention.key_value, sa.attention.out)
+        parts += _block_parts(ca, ca.attention.query, ca.attention.out)  # its keys/values onto z: precomputed
+        parts += _block_parts(mlp, mlp.hidden, mlp.out)
+    if decoder.final_norm is not None:
+        parts += [decoder.final_norm.scale, decoder.final_norm.offset]
+    parts += [decoder.head.hidden.weight, decoder.head.hidden.bias, decoder.head.out.weight, decoder.head.out.bias]
+    return jnp.concatenate([jnp.ravel(p).astype(jnp.float32) for p in parts])
+
+
+def beam_step(decoder, weights, token, previous, parent, ancestors, goal, position, time, context_out,
+              context_keys, context_values, kv):  # fmt: skip
+    """One decoder step of every beam (shapes in ``beam_step.cc``'s header); returns mean, std
+    (B, d), the ancestor table (B, S) and this step's keys/values (L, 2, B, D)."""
+    if not available():
+        raise RuntimeError("the CPU beam-step kernel is unavailable (see the warning)")
+    layer = decoder.layers[0]
+    L, (B, d), S = len(decoder.layers), token.shape, ancestors.shape[-1]
+    D = decoder.embed.positions.shape[-1]
+    results = (
+        jax.ShapeDtypeStruct((B, d), jnp.float32),
+        jax.ShapeDtypeStruct((B, d), jnp.float32),
+        jax.ShapeDtypeStruct((B, S), jnp.int32),
+        jax.ShapeDtypeStruct((L, 2, B, D), jnp.float32),
+    )
+    call = jax.ffi.ffi_call(TARGET, results, vmap_method="expand_dims")
+    step = jnp.stack([position, time]).astype(jnp.int32)
+    return call(
+        weights, token, previous, parent.astype(jnp.int32), ancestors.astype(jnp.int32), goal, step, context_out,
+        context_keys, context_values, kv,
+        dim=np.int64(D), heads=np.int64(layer.self_attention.attention.heads), layers=np.int64(L),
+        hidden=np.int64(layer.mlp.hidden.weight.shape[-1]), latents=np.int64(context_keys.shape[-1]),
+        max_horizon=np.int64(decoder.embed.positions.shape[0]), velocity=np.int64(decoder.velocity_tokens),
+        goal_offset=np.int64(decoder.goal_offset_tokens), pre_norm=np.int64(layer.self_attention.pre_norm),
+        eps=np.float32(layer.self_attention.norm.eps), std_floor=np.float32(decoder.head.floor),
+    )  # fmt: skip

@@ -1,0 +1,603 @@
+// One KV-cached decoder step of every beam of a beam search, as one XLA FFI call on CPU.
+//
+// The same function as guided_jax/decode/cache.py's `_advance` in the ancestry layout (tested
+// against it): the parents' ancestor rows and last tokens, the token features and embedding,
+// every layer (causal self-attention onto the cache read through the ancestor table, the
+// cross-attention onto z, the MLP; post- or pre-norm), the Gaussian head. XLA CPU runs that step
+// as ~170 small ops of ~1 us each (benchmarks/RESULTS.md, session 10); here it is one call.
+//
+// Shapes (one problem; leading axes of any input are vmap's batch, broadcast where of size 1):
+//   weights (W,) f32      every decoder weight, packed by guided_jax/decode/cpu_kernel.py
+//   token, previous (B, d) f32   the beams' new tokens; the last tokens before them (by parent)
+//   parent (B,) s32       beam b continues from beam parent[b]
+//   ancestors (B, S) s32  beam b's position s is cache row ancestors[b, s] (before the parent gather)
+//   goal (d,) f32
+//   step (2,) s32         position p written by this step (the cache holds 0 .. p-1), time index
+//   context_out (L, D) f32         one latent: each layer's cross-attention output
+//   context_keys, context_values (L, H, dh, K) f32   several latents: the keys/values onto z
+//   cache (S, L, 2, B, D) f32      keys (0) and values (1) of positions 0 .. p-1, heads in D
+// Results:
+//   mean, std (B, d) f32  the predictive of the next sample
+//   ancestors_out (B, S) s32       the ancestor table after this step (row b at position p)
+//   new_kv (L, 2, B, D) f32        this step's keys and values (the caller writes them at p)
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+#ifdef __SSE__
+#include <xmmintrin.h>
+#endif
+#if defined(__AVX2__) && defined(__FMA__)
+#include <immintrin.h>
+#define GUIDED_JAX_AVX2 1
+#endif
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+#define GUIDED_JAX_INLINE inline __attribute__((always_inline))
+
+struct Dims {
+  int64_t beams, capacity, data_dim, features, dim, heads, head_dim, layers, hidden, latents, max_horizon;
+  bool velocity, goal_offset, pre_norm;
+  float eps, std_floor;
+};
+
+// exp on [-87, 88] by 2^n * P(r), the Cephes single-precision polynomial: branch-free, so the
+// compiler vectorises the loops that call it (relative error ~1e-7).
+GUIDED_JAX_INLINE float fast_exp(float x) {
+  x = std::min(std::max(x, -87.0f), 88.0f);
+  const float n = std::floor(x * 1.44269504088896341f + 0.5f);
+  const float r = x - n * 0.693359375f + n * 2.12194440e-4f;
+  const float r2 = r * r;
+  float y = 1.9875691500e-4f;
+  y = y * r + 1.3981999507e-3f;
+  y = y * r + 8.3334519073e-3f;
+  y = y * r + 4.1665795894e-2f;
+  y = y * r + 1.6666665459e-1f;
+  y = y * r + 5.0000001201e-1f;
+  y = y * r2 + r + 1.0f;
+  const int32_t bits = (static_cast<int32_t>(n) + 127) << 23;
+  float scale;
+  std::memcpy(&scale, &bits, sizeof(scale));
+  return y * scale;
+}
+
+// jax.nn.gelu (approximate=True): 0.5 x (1 + tanh(c (x + 0.044715 x^3))) = x / (1 + exp(-2c (...))).
+GUIDED_JAX_INLINE float gelu(float x) {
+  const float inner = 0.7978845608028654f * (x + 0.044715f * x * x * x);
+  return x / (1.0f + fast_exp(-2.0f * inner));
+}
+
+// Rows [r, r + R) of y = x @ w + bias, columns [j, j + 16 C): R x C accumulators of 16 lanes that
+// share each load of w (fixed sizes, so that the compiler keeps them in vector registers).
+template <int R, int C>
+inline void dense_tile(const float* __restrict x, int64_t r, int64_t inp, const float* __restrict w,
+                       const float* __restrict bias, int64_t out, int64_t j, float* __restrict y) {
+  float acc[R][C * 16];
+  for (int i = 0; i < R; ++i)
+    for (int t = 0; t < C * 16; ++t) acc[i][t] = bias[j + t];
+  for (int64_t k = 0; k < inp; ++k) {
+    const float* wk = w + k * out + j;
+    for (int i = 0; i < R; ++i) {
+      const float xi = x[(r + i) * inp + k];
+      for (int t = 0; t < C * 16; ++t) acc[i][t] += xi * wk[t];
+    }
+  }
+  for (int i = 0; i < R; ++i)
+    for (int t = 0; t < C * 16; ++t) y[(r + i) * out + j + t] = acc[i][t];
+}
+
+template <int R>
+inline void dense_rows(const float* x, int64_t r, int64_t inp, const float* w, const float* bias, int64_t out,
+                       float* y) {
+  int64_t j = 0;
+  for (; j + 32 <= out; j += 32) dense_tile<R, 2>(x, r, inp, w, bias, out, j, y);
+  for (; j + 16 <= out; j += 16) dense_tile<R, 1>(x, r, inp, w, bias, out, j, y);
+  for (; j < out; ++j)  // a last few columns (the head's 2 d outputs)
+    for (int i = 0; i < R; ++i) {
+      float acc = bias[j];
+      for (int64_t k = 0; k < inp; ++k) acc += x[(r + i) * inp + k] * w[k * out + j];
+      y[(r + i) * out + j] = acc;
+    }
+}
+
+// y (rows, out) = x (rows, inp) @ w (inp, out) + bias, by blocks of 5 rows (25 beams: 5 blocks).
+void dense(const float* x, int64_t rows, int64_t inp, const float* w, const float* bias, int64_t out, float* y) {
+  int64_t r = 0;
+  for (; r + 5 <= rows; r += 5) dense_rows<5>(x, r, inp, w, bias, out, y);
+  for (; r + 2 <= rows; r += 2) dense_rows<2>(x, r, inp, w, bias, out, y);
+  for (; r < rows; ++r) dense_rows<1>(x, r, inp, w, bias, out, y);
+}
+
+// Sum of x[0 .. n) by 8 partial sums (a reduction the compiler vectorises; a plain running sum it
+// may not reorder).
+GUIDED_JAX_INLINE float sum8(const float* x, int64_t n) {
+  float part[8] = {0, 0, 0, 0, 0, 0, 0, 0};
+  int64_t i = 0;
+  for (; i + 8 <= n; i += 8)
+    for (int j = 0; j < 8; ++j) part[j] += x[i + j];
+  float total = 0.0f;
+  for (; i < n; ++i) total += x[i];
+  return total + ((part[0] + part[4]) + (part[1] + part[5])) + ((part[2] + part[6]) + (part[3] + part[7]));
+}
+
+// LayerNorm over the last axis of x (rows, dim), into y (may be x); dim <= 1024.
+void layer_norm(const float* x, int64_t rows, int64_t dim, const float* scale, const float* offset, float eps,
+                float* y) {
+  float centred[1024];
+  for (int64_t r = 0; r < rows; ++r) {
+    const float* xr = x + r * dim;
+    const float mean = sum8(xr, dim) / static_cast<float>(dim);
+    for (int64_t i = 0; i < dim; ++i) centred[i] = xr[i] - mean;
+    float squares[1024];
+    for (int64_t i = 0; i < dim; ++i) squares[i] = centred[i] * centred[i];
+    const float inv = 1.0f / std::sqrt(sum8(squares, dim) / static_cast<float>(dim) + eps);
+    float* yr = y + r * dim;
+    for (int64_t i = 0; i < dim; ++i) yr[i] = centred[i] * inv * scale[i] + offset[i];
+  }
+}
+
+// Consecutive slices of the packed weight vector, in the order cpu_kernel.pack_decoder writes them.
+struct Reader {
+  const float* at;
+  const float* take(int64_t n) {
+    const float* out = at;
+    at += n;
+    return out;
+  }
+};
+
+struct Block {  // one residual block's norm and its two products (attention: query and out)
+  const float *norm_scale, *norm_offset, *w_in, *b_in, *w_kv, *b_kv, *w_out, *b_out;
+};
+
+struct Layer {
+  Block self_attention, cross_attention, mlp;
+};
+
+struct Weights {
+  const float *embed_w, *embed_b, *positions;
+  std::vector<Layer> layers;
+  const float *final_scale, *final_offset;
+  const float *head_w1, *head_b1, *head_w2, *head_b2;
+  int64_t size;
+};
+
+Weights read_weights(const Dims& m, const float* packed) {
+  Reader r{packed};
+  Weights w;
+  const int64_t D = m.dim;
+  w.embed_w = r.take(m.features * D);
+  w.embed_b = r.take(D);
+  w.positions = r.take(m.max_horizon * D);
+  for (int64_t l = 0; l < m.layers; ++l) {
+    Layer layer;
+    Block& sa = layer.self_attention;
+    sa.norm_scale = r.take(D), sa.norm_offset = r.take(D);
+    sa.w_in = r.take(D * D), sa.b_in = r.take(D);
+    sa.w_kv = r.take(D * 2 * D), sa.b_kv = r.take(2 * D);
+    sa.w_out = r.take(D * D), sa.b_out = r.take(D);
+    Block& ca = layer.cross_attention;
+    ca.norm_scale = r.take(D), ca.norm_offset = r.take(D);
+    ca.w_in = r.take(D * D), ca.b_in = r.take(D);
+    ca.w_kv = ca.b_kv = nullptr;  // the keys/values onto z come precomputed
+    ca.w_out = r.take(D * D), ca.b_out = r.take(D);
+    Block& mlp = layer.mlp;
+    mlp.norm_scale = r.take(D), mlp.norm_offset = r.take(D);
+    mlp.w_in = r.take(D * m.hidden), mlp.b_in = r.take(m.hidden);
+    mlp.w_kv = mlp.b_kv = nullptr;
+    mlp.w_out = r.take(m.hidden * D), mlp.b_out = r.take(D);
+    w.layers.push_back(layer);
+  }
+  w.final_scale = w.final_offset = nullptr;
+  if (m.pre_norm) w.final_scale = r.take(D), w.final_offset = r.take(D);
+  w.head_w1 = r.take(D * D), w.head_b1 = r.take(D);
+  w.head_w2 = r.take(D * 2 * m.data_dim), w.head_b2 = r.take(2 * m.data_dim);
+  w.size = r.at - packed;
+  return w;
+}
+
+struct Scratch {
+  std::vector<float> features, velocity, h, x, q, kv, mixed, out, hidden, head, scores;
+  void reserve(const Dims& m) {
+    const int64_t B = m.beams, D = m.dim;
+    features.resize(B * m.features), velocity.resize(B * m.data_dim), h.resize(B * D), x.resize(B * D), q.resize(B * D), kv.resize(B * 2 * D);
+    mixed.resize(B * D), out.resize(B * D), hidden.resize(B * std::max(m.hidden, D)), head.resize(B * 2 * m.data_dim);
+    scores.resize(B * (std::max(m.capacity, m.latents) + 8) * m.heads);
+  }
+};
+
+// h <- LayerNorm(h + out) (post-norm) or h + out (pre-norm).
+void residual(const Dims& m, const Block& block, float* h, const float* out, int64_t rows) {
+  const int64_t n = rows * m.dim;
+  for (int64_t i = 0; i < n; ++i) h[i] += out[i];
+  if (!m.pre_norm) layer_norm(h, rows, m.dim, block.norm_scale, block.norm_offset, m.eps, h);
+}
+
+// The block's input: LayerNorm(h) (pre-norm) or h itself.
+const float* block_input(const Dims& m, const Block& block, const float* h, float* x, int64_t rows) {
+  if (!m.pre_norm) return h;
+  layer_norm(h, rows, m.dim, block.norm_scale, block.norm_offset, m.eps, x);
+  return x;
+}
+
+// Softmax of each head's scores sc[h * n .. h * n + n) in place; their sums in totals (H).
+void softmax_rows(float* sc, int64_t n, int64_t H, float* totals) {
+  for (int64_t hd = 0; hd < H; ++hd) {
+    float* row = sc + hd * n;
+    float top = row[0];
+    for (int64_t t = 1; t < n; ++t) top = std::max(top, row[t]);
+    float total = 0.0f;
+    for (int64_t t = 0; t < n; ++t) {
+      row[t] = fast_exp(row[t] - top);
+      total += row[t];
+    }
+    totals[hd] = total;
+  }
+}
+
+// Causal self-attention of every beam of one layer. q (B, D): the scaled queries; own (B, 2 D):
+// this step's keys and values (position p); cache: the layer's (B, D) key block of position 0,
+// positions `stride` floats apart, the value block B * D after each key block; rows[b * S + t]:
+// the cache row of beam b's position t. Positions run outermost, so each position's key and
+// value blocks (B * D contiguous floats) are read in order. Scores: sc (B, H, p + 1).
+struct Attention {
+  int64_t B, H, dh, S, p, stride;
+  const float* cache;
+  const int32_t* rows;
+  const float* key(int64_t b, int64_t t, const float* own) const {
+    return t == p ? own + b * 2 * H * dh : cache + t * stride + rows[b * S + t] * H * dh;
+  }
+  const float* value(int64_t b, int64_t t, const float* own) const {
+    return t == p ? own + b * 2 * H * dh + H * dh : cache + t * stride + B * H * dh + rows[b * S + t] * H * dh;
+  }
+};
+
+#ifdef GUIDED_JAX_AVX2
+// The sums of eight vectors' lanes: r[j] = sum(a[j]).
+GUIDED_JAX_INLINE __m256 lane_sums(const __m256* a) {
+  const __m256 t0 = _mm256_hadd_ps(a[0], a[1]), t1 = _mm256_hadd_ps(a[2], a[3]);
+  const __m256 t2 = _mm256_hadd_ps(a[4], a[5]), t3 = _mm256_hadd_ps(a[6], a[7]);
+  const __m256 u0 = _mm256_hadd_ps(t0, t1), u1 = _mm256_hadd_ps(t2, t3);
+  return _mm256_add_ps(_mm256_permute2f128_ps(u0, u1, 0x20), _mm256_permute2f128_ps(u0, u1, 0x31));
+}
+
+// One beam's attention, H heads of 8 CH lanes, by AVX2: the scores of 8 positions of a head at a
+// time (their products, then one transposing sum), the softmax along positions, and the mixed
+// values accumulated in H CH vector registers. sc: H rows of n rounded up to 8.
+template <int H, int CH>
+void attend_beam_avx2(const Attention& a, int64_t b, const float* q, const float* own, float* sc, float* mixed) {
+  constexpr int DH = 8 * CH;
+  const int64_t n = a.p + 1, width = (n + 7) / 8 * 8;
+  __m256 query[H * CH];
+  for (int c = 0; c < H * CH; ++c) query[c] = _mm256_loadu_ps(q + 8 * c);
+  for (int64_t t0 = 0; t0 < n; t0 += 8) {
+    const float* rows[8];
+    for (int j = 0; j < 8; ++j) rows[j] = a.key(b, std::min(t0 + j, n - 1), own);  // past n: repeated, unused
+    for (int h = 0; h < H; ++h) {
+      __m256 products[8];
+      for (int j = 0; j < 8; ++j) {
+        __m256 acc = _mm256_mul_ps(query[h * CH], _mm256_loadu_ps(rows[j] + h * DH));
+        for (int c = 1; c < CH; ++c) acc = _mm256_fmadd_ps(query[h * CH + c], _mm256_loadu_ps(rows[j] + h * DH + 8 * c), acc);
+        products[j] = acc;
+      }
+      _mm256_storeu_ps(sc + h * width + t0, lane_sums(products));
+    }
+  }
+  float inv[H];
+  for (int h = 0; h < H; ++h) {
+    float* row = sc + h * width;
+    float top = row[0];
+    for (int64_t t = 1; t < n; ++t) top = std::max(top, row[t]);
+    for (int64_t t = 0; t < n; ++t) row[t] = fast_exp(row[t] - top);
+    inv[h] = 1.0f / sum8(row, n);
+  }
+  __m256 acc[H * CH];
+  for (int c = 0; c < H * CH; ++c) acc[c] = _mm256_setzero_ps();
+  for (int64_t t = 0; t < n; ++t) {
+    const float* v = a.value(b, t, own);
+    for (int h = 0; h < H; ++h) {
+      const __m256 w = _mm256_broadcast_ss(sc + h * width + t);
+      for (int c = 0; c < CH; ++c) acc[h * CH + c] = _mm256_fmadd_ps(w, _mm256_loadu_ps(v + h * DH + 8 * c), acc[h * CH + c]);
+    }
+  }
+  for (int h = 0; h < H; ++h)
+    for (int c = 0; c < CH; ++c) _mm256_storeu_ps(mixed + h * DH + 8 * c, _mm256_mul_ps(acc[h * CH + c], _mm256_set1_ps(inv[h])));
+}
+
+template <int H, int CH>
+void attend_avx2(const Attention& a, const float* q, const float* own, float* sc, float* mixed) {
+  const int64_t D = a.H * a.dh;
+  for (int64_t b = 0; b < a.B; ++b) attend_beam_avx2<H, CH>(a, b, q + b * D, own, sc, mixed + b * D);
+}
+#endif
+
+void scores_any(const Attention& a, const float* q, const float* own, float* sc) {
+  const int64_t n = a.p + 1;
+  for (int64_t t = 0; t < n; ++t)
+    for (int64_t b = 0; b < a.B; ++b) {
+      const float* k = a.key(b, t, own);
+      const float* qb = q + b * a.H * a.dh;
+      for (int64_t h = 0; h < a.H; ++h) {
+        float acc = 0.0f;
+        for (int64_t i = 0; i < a.dh; ++i) acc += qb[h * a.dh + i] * k[h * a.dh + i];
+        sc[(b * a.H + h) * n + t] = acc;
+      }
+    }
+}
+
+// mixed (B, D) = softmax(scores) @ values, per beam and head (generic sizes; scores sc (B, H, n)).
+void attend_any(const Attention& a, const float* q, const float* own, float* sc, float* mixed) {
+  const int64_t n = a.p + 1, D = a.H * a.dh;
+  scores_any(a, q, own, sc);
+  for (int64_t r = 0; r < a.B * a.H; ++r) {  // softmax of each (beam, head) row, normalised
+    float* row = sc + r * n;
+    float top = row[0];
+    for (int64_t t = 1; t < n; ++t) top = std::max(top, row[t]);
+    for (int64_t t = 0; t < n; ++t) row[t] = fast_exp(row[t] - top);
+    const float inv = 1.0f / sum8(row, n);
+    for (int64_t t = 0; t < n; ++t) row[t] *= inv;
+  }
+  for (int64_t i = 0; i < a.B * D; ++i) mixed[i] = 0.0f;
+  for (int64_t t = 0; t < n; ++t)
+    for (int64_t b = 0; b < a.B; ++b) {
+      const float* v = a.value(b, t, own);
+      float* out = mixed + b * D;
+      for (int64_t h = 0; h < a.H; ++h) {
+        const float w = sc[(b * a.H + h) * n + t];
+        for (int64_t i = 0; i < a.dh; ++i) out[h * a.dh + i] += w * v[h * a.dh + i];
+      }
+    }
+}
+
+void attend_layer(const Attention& a, const float* q, const float* own, float* sc, float* mixed) {
+#ifdef GUIDED_JAX_AVX2
+#define GUIDED_JAX_HEADS(h, ch) \
+  if (a.H == h && a.dh == 8 * ch) return attend_avx2<h, ch>(a, q, own, sc, mixed);
+  GUIDED_JAX_HEADS(4, 1)  // compact, width 32
+  GUIDED_JAX_HEADS(4, 2)  // compact, width 64 (the shipped models)
+  GUIDED_JAX_HEADS(4, 4)  // compact, width 128
+  GUIDED_JAX_HEADS(2, 1)  // wide heads
+  GUIDED_JAX_HEADS(2, 2)
+  GUIDED_JAX_HEADS(8, 1)
+  GUIDED_JAX_HEADS(8, 2)
+  GUIDED_JAX_HEADS(1, 1)
+  GUIDED_JAX_HEADS(1, 2)
+#undef GUIDED_JAX_HEADS
+#endif
+  attend_any(a, q, own, sc, mixed);
+}
+
+// One problem's step (see the header).
+void beam_step(const Dims& m, const Weights& w, const float* token, const float* previous, const int32_t* parent,
+               const int32_t* ancestors, const float* goal, int64_t p, int64_t time, const float* context_out,
+               const float* context_keys, const float* context_values, const float* cache, float* mean,
+               float* std_out, int32_t* ancestors_out, float* new_kv, Scratch& s) {
+  const int64_t B = m.beams, S = m.capacity, d = m.data_dim, D = m.dim, H = m.heads, dh = m.head_dim;
+  const float scale = 1.0f / std::sqrt(static_cast<float>(dh));
+  for (int64_t b = 0; b < B; ++b) {
+    const int32_t from = parent[b];
+    for (int64_t t = 0; t < S; ++t) ancestors_out[b * S + t] = t == p ? static_cast<int32_t>(b) : ancestors[from * S + t];
+  }
+  // features [token, velocity, goal - token] and the velocity of the constant-velocity residual
+  std::vector<float>& velocity = s.velocity;  // (B, d)
+  for (int64_t b = 0; b < B; ++b) {
+    const float* tok = token + b * d;
+    const float* prev = previous + parent[b] * d;
+    float* f = s.features.data() + b * m.features;
+    int64_t at = 0;
+    for (int64_t i = 0; i < d; ++i) f[at++] = tok[i];
+    for (int64_t i = 0; i < d; ++i) velocity[b * d + i] = m.velocity && p >= 2 ? tok[i] - prev[i] : 0.0f;
+    if (m.velocity)
+      for (int64_t i = 0; i < d; ++i) f[at++] = velocity[b * d + i];
+    if (m.goal_offset)
+      for (int64_t i = 0; i < d; ++i) f[at++] = goal[i] - tok[i];
+  }
+  float* h = s.h.data();
+  dense(s.features.data(), B, m.features, w.embed_w, w.embed_b, D, h);
+  const float* position = w.positions + time * D;
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t i = 0; i < D; ++i) h[b * D + i] += position[i];
+  const int64_t row_stride = m.layers * 2 * B * D;  // one position of the cache
+  float totals[256];
+  for (int64_t l = 0; l < m.layers; ++l) {
+    const Layer& layer = w.layers[l];
+    // causal self-attention: positions 0 .. p-1 from the cache through the ancestor table, p from kv
+    const Block& sa = layer.self_attention;
+    const float* x = block_input(m, sa, h, s.x.data(), B);
+    dense(x, B, D, sa.w_in, sa.b_in, D, s.q.data());
+    dense(x, B, D, sa.w_kv, sa.b_kv, 2 * D, s.kv.data());
+    for (int64_t b = 0; b < B; ++b) {
+      std::memcpy(new_kv + ((l * 2 + 0) * B + b) * D, s.kv.data() + b * 2 * D, D * sizeof(float));
+      std::memcpy(new_kv + ((l * 2 + 1) * B + b) * D, s.kv.data() + b * 2 * D + D, D * sizeof(float));
+    }
+    for (int64_t i = 0; i < B * D; ++i) s.q[i] *= scale;
+    const Attention attention{B, H, dh, S, p, row_stride, cache + l * 2 * B * D, ancestors_out};
+    attend_layer(attention, s.q.data(), s.kv.data(), s.scores.data(), s.mixed.data());
+    dense(s.mixed.data(), B, D, sa.w_out, sa.b_out, D, s.out.data());
+    residual(m, sa, h, s.out.data(), B);
+    // cross-attention onto z
+    const Block& ca = layer.cross_attention;
+    if (m.latents == 1) {  // one key: its softmax weight is 1, the output is the same for every query
+      for (int64_t b = 0; b < B; ++b) std::memcpy(s.out.data() + b * D, context_out + l * D, D * sizeof(float));
+    } else {
+      const int64_t K = m.latents;
+      const float* ck = context_keys + l * D * K;  // (H, dh, K)
+      const float* cv = context_values + l * D * K;
+      const float* xc = block_input(m, ca, h, s.x.data(), B);
+      dense(xc, B, D, ca.w_in, ca.b_in, D, s.q.data());
+      for (int64_t b = 0; b < B; ++b) {
+        const float* q = s.q.data() + b * D;
+        float* sc = s.scores.data();
+        for (int64_t k = 0; k < K; ++k)
+          for (int64_t hd = 0; hd < H; ++hd) {
+            float acc = 0.0f;
+            for (int64_t i = 0; i < dh; ++i) acc += q[hd * dh + i] * ck[(hd * dh + i) * K + k];
+            sc[hd * K + k] = acc * scale;
+          }
+        softmax_rows(sc, K, H, totals);
+        float* mixed = s.mixed.data() + b * D;
+        for (int64_t hd = 0; hd < H; ++hd)
+          for (int64_t i = 0; i < dh; ++i) {
+            float acc = 0.0f;
+            for (int64_t k = 0; k < K; ++k) acc += sc[hd * K + k] * cv[(hd * dh + i) * K + k];
+            mixed[hd * dh + i] = acc / totals[hd];
+          }
+      }
+      dense(s.mixed.data(), B, D, ca.w_out, ca.b_out, D, s.out.data());
+    }
+    residual(m, ca, h, s.out.data(), B);
+    // MLP
+    const Block& mlp = layer.mlp;
+    const float* xm = block_input(m, mlp, h, s.x.data(), B);
+    dense(xm, B, D, mlp.w_in, mlp.b_in, m.hidden, s.hidden.data());
+    for (int64_t i = 0; i < B * m.hidden; ++i) s.hidden[i] = gelu(s.hidden[i]);
+    dense(s.hidden.data(), B, m.hidden, mlp.w_out, mlp.b_out, D, s.out.data());
+    residual(m, mlp, h, s.out.data(), B);
+  }
+  if (m.pre_norm) layer_norm(h, B, D, w.final_scale, w.final_offset, m.eps, h);
+  dense(h, B, D, w.head_w1, w.head_b1, D, s.hidden.data());
+  for (int64_t i = 0; i < B * D; ++i) s.hidden[i] = gelu(s.hidden[i]);
+  dense(s.hidden.data(), B, D, w.head_w2, w.head_b2, 2 * d, s.head.data());
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t i = 0; i < d; ++i) {
+      const float delta = s.head[b * 2 * d + i], raw = s.head[b * 2 * d + d + i];
+      mean[b * d + i] = token[b * d + i] + velocity[b * d + i] + delta;
+      // jax.nn.softplus: log(1 + exp(raw)), stable for either sign
+      std_out[b * d + i] = std::max(raw, 0.0f) + std::log1p(std::exp(-std::fabs(raw))) + m.std_floor;
+    }
+}
+
+// Denormals flushed to zero while in scope, as in XLA's own CPU ops (and ~2x faster here).
+struct FlushDenormals {
+#ifdef __SSE__
+  unsigned int saved = _mm_getcsr();
+  FlushDenormals() { _mm_setcsr(saved | 0x8040); }
+  ~FlushDenormals() { _mm_setcsr(saved); }
+#endif
+};
+
+// Leading (vmapped) axes: jax.vmap with vmap_method="expand_dims" gives every input as many
+// leading axes as the results have, each of the results' size or 1 (broadcast).
+struct Batching {
+  std::vector<int64_t> shape;  // the results' leading axes
+  int64_t count = 1;
+  bool fits(const ffi::AnyBuffer::Dimensions& dims, int64_t core_rank) const {
+    if (static_cast<int64_t>(dims.size()) != static_cast<int64_t>(shape.size()) + core_rank) return false;
+    for (size_t a = 0; a < shape.size(); ++a)
+      if (dims[a] != 1 && dims[a] != shape[a]) return false;
+    return true;
+  }
+  // the offset of batch element n (row-major over `shape`) in an input of core size core_size
+  int64_t offset(const ffi::AnyBuffer::Dimensions& dims, int64_t core_size, int64_t n) const {
+    int64_t at = 0, stride = core_size;
+    for (int64_t a = static_cast<int64_t>(shape.size()) - 1; a >= 0; --a) {
+      const int64_t index = n % shape[a];
+      n /= shape[a];
+      if (dims[a] != 1) at += index * stride;
+      stride *= dims[a];
+    }
+    return at;
+  }
+};
+
+// The number of elements of dims' last `core_rank` axes.
+int64_t product(const ffi::AnyBuffer::Dimensions& dims, int64_t core_rank) {
+  int64_t n = 1;
+  for (size_t a = dims.size() - core_rank; a < dims.size(); ++a) n *= dims[a];
+  return n;
+}
+
+ffi::Error BeamStepImpl(ffi::AnyBuffer weights, ffi::AnyBuffer token, ffi::AnyBuffer previous, ffi::AnyBuffer parent,
+                        ffi::AnyBuffer ancestors, ffi::AnyBuffer goal, ffi::AnyBuffer step, ffi::AnyBuffer context_out,
+                        ffi::AnyBuffer context_keys, ffi::AnyBuffer context_values, ffi::AnyBuffer cache,
+                        ffi::Result<ffi::AnyBuffer> mean, ffi::Result<ffi::AnyBuffer> std_out,
+                        ffi::Result<ffi::AnyBuffer> ancestors_out, ffi::Result<ffi::AnyBuffer> new_kv, int64_t dim,
+                        int64_t heads, int64_t layers, int64_t hidden, int64_t latents, int64_t max_horizon,
+                        int64_t velocity, int64_t goal_offset, int64_t pre_norm, float eps, float std_floor) {
+  Dims m;
+  const auto tdims = token.dimensions();
+  const auto adims = ancestors.dimensions();
+  if (tdims.size() < 2 || adims.size() < 2) return ffi::Error::InvalidArgument("beam_step: token and ancestors need (B, d) and (B, S)");
+  m.beams = tdims[tdims.size() - 2], m.data_dim = tdims[tdims.size() - 1], m.capacity = adims[adims.size() - 1];
+  m.dim = dim, m.heads = heads, m.head_dim = dim / heads, m.layers = layers, m.hidden = hidden, m.latents = latents;
+  m.max_horizon = max_horizon, m.velocity = velocity != 0, m.goal_offset = goal_offset != 0, m.pre_norm = pre_norm != 0;
+  m.features = m.data_dim * (1 + m.velocity + m.goal_offset), m.eps = eps, m.std_floor = std_floor;
+  if (m.heads > 256) return ffi::Error::InvalidArgument("beam_step: at most 256 heads");
+  Batching batch;
+  const auto mdims = mean->dimensions();
+  for (size_t a = 0; a + 2 < mdims.size(); ++a) batch.shape.push_back(mdims[a]), batch.count *= mdims[a];
+  const int64_t B = m.beams, d = m.data_dim, S = m.capacity, D = m.dim, L = m.layers, K = m.latents;
+  const auto wdims = weights.dimensions();
+  const int64_t wsize = wdims[wdims.size() - 1];
+  struct Input {
+    const ffi::AnyBuffer& buffer;
+    int64_t core_rank, core_size;
+  };
+  const Input inputs[] = {{weights, 1, wsize},          {token, 2, B * d},       {previous, 2, B * d},
+                          {parent, 1, B},               {ancestors, 2, B * S},   {goal, 1, d},
+                          {step, 1, 2},                 {context_out, 2, L * D}, {context_keys, 4, L * D * K},
+                          {context_values, 4, L * D * K}, {cache, 5, S * L * 2 * B * D}};
+  int64_t at[11];
+  for (const Input& input : inputs)
+    if (!batch.fits(input.buffer.dimensions(), input.core_rank) || product(input.buffer.dimensions(), input.core_rank) != input.core_size)
+      return ffi::Error::InvalidArgument("beam_step: an input's shape does not match the beams, dims or batch");
+  thread_local Scratch scratch;
+  scratch.reserve(m);
+  const FlushDenormals flush;
+  for (int64_t n = 0; n < batch.count; ++n) {
+    for (int i = 0; i < 11; ++i) at[i] = batch.offset(inputs[i].buffer.dimensions(), inputs[i].core_size, n);
+    const Weights w = read_weights(m, weights.typed_data<float>() + at[0]);
+    if (w.size != wsize) return ffi::Error::InvalidArgument("beam_step: the packed weights do not match the dims");
+    const int32_t* st = step.typed_data<int32_t>() + at[6];
+    const int64_t p = st[0], time = st[1];
+    if (p < 0 || p >= S || time < 0 || time >= m.max_horizon)
+      return ffi::Error::InvalidArgument("beam_step: position or time index out of range");
+    beam_step(m, w, token.typed_data<float>() + at[1], previous.typed_data<float>() + at[2],
+              parent.typed_data<int32_t>() + at[3], ancestors.typed_data<int32_t>() + at[4],
+              goal.typed_data<float>() + at[5], p, time, context_out.typed_data<float>() + at[7],
+              context_keys.typed_data<float>() + at[8], context_values.typed_data<float>() + at[9],
+              cache.typed_data<float>() + at[10], mean->typed_data<float>() + n * B * d,
+              std_out->typed_data<float>() + n * B * d, ancestors_out->typed_data<int32_t>() + n * B * S,
+              new_kv->typed_data<float>() + n * L * 2 * B * D, scratch);
+  }
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GuidedJaxBeamStep, BeamStepImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()  // weights
+                                  .Arg<ffi::AnyBuffer>()  // token
+                                  .Arg<ffi::AnyBuffer>()  // previous
+                                  .Arg<ffi::AnyBuffer>()  // parent
+                                  .Arg<ffi::AnyBuffer>()  // ancestors
+                                  .Arg<ffi::AnyBuffer>()  // goal
+                                  .Arg<ffi::AnyBuffer>()  // step
+                                  .Arg<ffi::AnyBuffer>()  // context_out
+                                  .Arg<ffi::AnyBuffer>()  // context_keys
+                                  .Arg<ffi::AnyBuffer>()  // context_values
+                                  .Arg<ffi::AnyBuffer>()  // cache
+                                  .Ret<ffi::AnyBuffer>()  // mean
+                                  .Ret<ffi::AnyBuffer>()  // std
+                                  .Ret<ffi::AnyBuffer>()  // ancestors_out
+                                  .Ret<ffi::AnyBuffer>()  // new_kv
+                                  .Attr<int64_t>("dim")
+                                  .Attr<int64_t>("heads")
+                                  .Attr<int64_t>("layers")
+                                  .Attr<int64_t>("hidden")
+                                  .Attr<int64_t>("latents")
+                                  .Attr<int64_t>("max_horizon")
+                                  .Attr<int64_t>("velocity")
+                                  .Attr<int64_t>("goal_offset")
+                                  .Attr<int64_t>("pre_norm")
+                                  .Attr<float>("eps")
+                                  .Attr<float>("std_floor"));

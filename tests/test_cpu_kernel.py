@@ -1,0 +1,135 @@
+"""The compiled CPU beam step (``decode/cpu_kernel``) equals the XLA beam step it replaces."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import guided_jax as gj
+from guided_jax.decode import cache as cache_module
+from guided_jax.decode import cpu_kernel
+from guided_jax.decode.cache import decode_beams, init_cache, select_beams, tile_beams
+from guided_jax.model import init_model, tiny_config
+from guided_jax.model.attention import input_major
+
+pytestmark = pytest.mark.skipif(not cpu_kernel.available(), reason="no C++ compiler for the CPU kernel")
+
+# head size 8 (the vectorised attention), 4 and 2 (the generic one); one and two latents; both norms
+VARIANTS = [
+    dict(velocity_tokens=True),
+    dict(num_latents=1, norm="pre", goal_offset_tokens=True),
+    dict(num_latents=1, decoder_heads=4, velocity_tokens=True, goal_offset_tokens=True),
+    dict(embed_dim=32, decoder_heads=4, num_latents=1, decoder_layers=3, velocity_tokens=True),
+    dict(decoder_heads=8),
+]
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_kernel_beam_steps_equal_the_xla_beam_steps(variant, monkeypatch):
+    """Beams continued from shuffled parents, step by step to the cache's last position: the
+    kernel's predictive equals the XLA ancestry layout's, and so does the ancestor table."""
+    config = dataclasses.replace(tiny_config(3), **variant)
+    decoder = input_major(init_model(config, space="ee", robot="panda", key=jax.random.key(0)).cvae.decoder)
+    z = jax.random.normal(jax.random.key(1), (config.num_latents, config.latent_dim))
+    horizon, beams = 12, 5
+    cache, _, _ = init_cache(decoder, z, jnp.zeros(3), jnp.ones(3), horizon, horizon)
+    tokens = jax.random.normal(jax.random.key(2), (horizon - 2, beams, 3))
+    parents = jax.random.randint(jax.random.key(3), (horizon - 2, beams), 0, beams)
+    monkeypatch.setattr(cache_module, "CPU_KERNEL", False)
+    monkeypatch.setattr(cache_module, "ANCESTRY_CACHE", True)
+    xla = tile_beams(cache, beams, decoder)
+    monkeypatch.setattr(cache_module, "CPU_KERNEL", True)
+    kernel = tile_beams(cache, beams, decoder)
+    assert xla.weights is None and kernel.weights is not None
+    step = jax.jit(decode_beams)
+    for j in range(horizon - 2):  # positions 2 .. horizon - 1: the cache's last
+        xla, mean, std = step(decoder, xla, tokens[j], parents[j])
+        kernel, kernel_mean, kernel_std = step(decoder, kernel, tokens[j], parents[j])
+        np.testing.assert_allclose(kernel_mean, mean, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(kernel_std, std, rtol=1e-5, atol=1e-6)
+        np.testing.assert_array_equal(kernel.ancestors, xla.ancestors)
+    assert int(kernel.length) == horizon
+    moved = select_beams(kernel, jnp.array([4, 3, 2, 1, 0]))
+    np.testing.assert_array_equal(moved.ancestors, kernel.ancestors[::-1])
+
+
+def _problem():
+    config = dataclasses.replace(tiny_config(3), velocity_tokens=True, goal_offset_tokens=True)
+    model = init_model(config, space="ee", robot="panda", key=jax.random.key(4))
+    start, goal = jnp.array([0.3, -0.2, 0.5]), jnp.array([0.5, 0.3, 0.4])
+    items = [gj.SphereObstacles(jnp.array([[0.4, 0.05, 0.45]]), jnp.array([0.05])),
+             gj.VelocityBounds(jnp.full(3, -0.05), jnp.full(3, 0.05))]  # fmt: skip
+    return model, start, goal, items
+
+
+@pytest.mark.parametrize("search", ["beam", "cbs"])
+def test_kernel_generates_the_xla_trajectories(search, monkeypatch):
+    """``generate`` with beams through the kernel equals the XLA beam search (float32 rounding)."""
+    model, start, goal, items = _problem()
+    if search == "cbs":
+        items.append(gj.ViaPoint(8, 0.5 * (start + goal), 0.01))
+    cons = gj.Constraints.combine(3, items)
+
+    def run():
+        return generate(model, start, goal, cons, key=jax.random.key(5), beam_size=4, search=search, horizon=16)
+
+    generate = gj.generate
+    results = []
+    for on in (False, True):
+        monkeypatch.setattr(cache_module, "CPU_KERNEL", on)
+        jax.clear_caches()  # the layout is read when the program is traced
+        results.append(run())
+    jax.clear_caches()
+    for a, b in zip(jax.tree.leaves(results[0]), jax.tree.leaves(results[1]), strict=True):
+        np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), rtol=1e-4, atol=1e-5)
+
+
+def test_vmapped_kernel_equals_single_calls(monkeypatch):
+    """Under vmap the kernel loops over the batch (broadcasting unbatched inputs): vmapped over
+    goals, over keys only (one shared cache) and nested, it equals one call per problem (to the
+    float rounding that vmap changes in the XLA scoring ops around it)."""
+    monkeypatch.setattr(cache_module, "CPU_KERNEL", True)
+    jax.clear_caches()
+    model, start, goal, items = _problem()
+    cons = gj.Constraints.combine(3, items)
+    one = lambda k, g: gj.generate(model, start, g, cons, key=k, beam_size=3, horizon=12).trajectory  # noqa: E731
+    keys = jax.random.split(jax.random.key(6), 4)
+    goals = goal + 0.05 * jax.random.normal(jax.random.key(7), (4, 3))
+    single = np.stack([one(k, g) for k, g in zip(keys, goals, strict=True)])
+    close = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)  # noqa: E731
+    close(jax.vmap(one)(keys, goals), single)
+    same_goal = np.stack([one(k, goal) for k in keys])
+    close(jax.vmap(one, in_axes=(0, None))(keys, goal), same_goal)
+    nested = jax.vmap(jax.vmap(one))(keys.reshape(2, 2), goals.reshape(2, 2, 3))
+    close(nested.reshape(single.shape), single)
+    jax.clear_caches()
+
+
+def test_unavailable_kernel_falls_back_with_a_warning(monkeypatch, tmp_path):
+    """No compiler, or a source that does not compile: a warning, and decoding stays in XLA."""
+    monkeypatch.setattr(cpu_kernel, "_compiler", lambda: None)
+    with pytest.warns(UserWarning, match="no C\\+\\+ compiler"):
+        assert not cpu_kernel.available.__wrapped__()
+    monkeypatch.undo()
+    broken = tmp_path / "beam_step.cc"
+    broken.write_text("this is not C++\n")
+    monkeypatch.setattr(cpu_kernel, "SOURCE", broken)
+    monkeypatch.setenv("GUIDED_JAX_CACHE", str(tmp_path / "cache"))
+    with pytest.warns(UserWarning, match="unavailable"):
+        assert not cpu_kernel.available.__wrapped__()
+    monkeypatch.setenv("GUIDED_JAX_CPU_KERNEL", "0")
+    assert not cpu_kernel.available.__wrapped__()
+
+
+def test_the_compiled_library_is_cached_by_source(monkeypatch, tmp_path):
+    monkeypatch.setenv("GUIDED_JAX_CACHE", str(tmp_path))
+    compiler = cpu_kernel._compiler()
+    path = cpu_kernel.build(compiler)
+    assert path.parent == tmp_path / "kernels" and path.exists()
+    assert cpu_kernel.build(compiler) == path  # cached: no second build
+    copy = tmp_path / "beam_step.cc"
+    copy.write_text(cpu_kernel.SOURCE.read_text() + "\n// changed\n")
+    monkeypatch.setattr(cpu_kernel, "SOURCE", copy)
+    assert cpu_kernel.library_path(compiler) != path
