@@ -294,21 +294,31 @@ void attend_beam_avx2(const Attention& a, int64_t b, const float* q, const float
   float inv[H];
   for (int h = 0; h < H; ++h) {
     float* row = sc + h * width;
-    float top = row[0];
-    for (int64_t t = 1; t < n; ++t) top = std::max(top, row[t]);
-    for (int64_t t = 0; t < n; ++t) row[t] = fast_exp(row[t] - top);
+    __m256 top = _mm256_loadu_ps(row);
+    for (int64_t t = 8; t + 8 <= n; t += 8) top = _mm256_max_ps(top, _mm256_loadu_ps(row + t));
+    float lanes[8];
+    _mm256_storeu_ps(lanes, top);
+    float best = lanes[0];
+    for (int j = 1; j < 8 && j < n; ++j) best = std::max(best, lanes[j]);
+    for (int64_t t = n / 8 * 8; t < n; ++t) best = std::max(best, row[t]);
+    for (int64_t t = 0; t < n; ++t) row[t] = fast_exp(row[t] - best);
     inv[h] = 1.0f / sum8(row, n);
   }
   __m256 acc[H * CH];
+#pragma GCC unroll 16
   for (int c = 0; c < H * CH; ++c) acc[c] = _mm256_setzero_ps();
   for (int64_t t = 0; t < n; ++t) {
     const float* v = a.value(b, t, own);
+#pragma GCC unroll 16
     for (int h = 0; h < H; ++h) {
       const __m256 w = _mm256_broadcast_ss(sc + h * width + t);
+#pragma GCC unroll 16
       for (int c = 0; c < CH; ++c) acc[h * CH + c] = _mm256_fmadd_ps(w, _mm256_loadu_ps(v + h * DH + 8 * c), acc[h * CH + c]);
     }
   }
+#pragma GCC unroll 16
   for (int h = 0; h < H; ++h)
+#pragma GCC unroll 16
     for (int c = 0; c < CH; ++c) _mm256_storeu_ps(mixed + h * DH + 8 * c, _mm256_mul_ps(acc[h * CH + c], _mm256_set1_ps(inv[h])));
 }
 
