@@ -6,12 +6,12 @@
 
 Variants (run each in its own process: the compiled program is cached per function): ``base``
 (the gathered cache layout, on any backend, the decoder step as XLA ops); ``kernel`` (the CPU
-default: each beam step one compiled call, ``decode/cpu_kernel``); ``ancestry`` (the same search with the ancestry cache
-layout, ``cache.ANCESTRY_CACHE``: caches written in place and read through a per-beam ancestor
-table, the GPU default); ``ancestry-prefix`` (that layout, attention reading only the first
-16, 32, 48 or 64 positions, the fewest that hold the history: a ``lax.switch`` on the position);
-``ancestry-bf16`` (that layout with the self-attention keys and values stored in bfloat16: half
-the bytes read per step; rounds the results); ``ancestry-prefix-bf16`` (both); ``no-gather``
+default: each beam step one compiled call, ``decode/cpu_kernel``); ``ancestry`` (the GPU
+default: the ancestry cache layout, ``cache.ANCESTRY_CACHE``: caches written in place and read
+through a per-beam ancestor table, attention reading only the first 16, 32, 48 or 64 positions,
+``cache.ANCESTRY_PREFIX_CHUNK``); ``ancestry-whole`` (that layout, attention reading every
+position); ``ancestry-bf16`` (the GPU default with the self-attention keys and values stored in
+bfloat16: half the bytes read per step; rounds the results); ``no-gather``
 (the parents' caches are not gathered: every beam keeps its own); ``no-decode`` (the decoder
 step is replaced by a constant-velocity guess, cache untouched); ``no-score`` (candidates are
 drawn without truncation, via points or obstacle terms). The differences to ``base`` bound each
@@ -33,10 +33,8 @@ import guided_jax.decode.beam as beam
 from guided_jax.decode import generate
 
 VARIANTS = (
-    "base", "kernel", "ancestry", "ancestry-prefix", "ancestry-bf16", "ancestry-prefix-bf16", "no-gather", "no-decode",
-    "no-score",
+    "base", "kernel", "ancestry", "ancestry-whole", "ancestry-bf16", "no-gather", "no-decode", "no-score"
 )  # fmt: skip
-PREFIX_CHUNK = 16  # ancestry-prefix: attention reads the first 16, 32, ... positions, the fewest that hold 0..p
 
 
 def _remove(variant: str) -> None:
@@ -44,21 +42,13 @@ def _remove(variant: str) -> None:
 
     cache.ANCESTRY_CACHE = variant.startswith("ancestry")  # every other variant: the gathered layout
     cache.CPU_KERNEL = variant == "kernel"  # every other variant: XLA ops
-    if variant.startswith("ancestry-prefix"):
-        full = cache._self_attention_ancestry
-
-        def prefix_attention(block, h, x, keys, values, ancestors, p):
-            size = keys.shape[0]
-            lengths = [min(n, size) for n in range(PREFIX_CHUNK, size + PREFIX_CHUNK, PREFIX_CHUNK)]
-            branches = [lambda n=n: full(block, h, x, keys[:n], values[:n], ancestors[:, :n], p) for n in lengths]
-            return jax.lax.switch(p // PREFIX_CHUNK, branches)  # switch clamps the index to the last branch
-
-        cache._self_attention_ancestry = prefix_attention
+    if variant == "ancestry-whole":
+        cache.ANCESTRY_PREFIX_CHUNK = None  # attention reads every position of the cache
     if variant.endswith("bf16"):
         tile = beam.tile_beams
 
-        def bf16_cache(one, beams):
-            tiled = tile(one, beams)
+        def bf16_cache(one, beams, decoder=None):
+            tiled = tile(one, beams, decoder)
             narrow = lambda arrays: tuple(a.astype(jnp.bfloat16) for a in arrays)  # noqa: E731
             return tiled._replace(keys=narrow(tiled.keys), values=narrow(tiled.values))
 

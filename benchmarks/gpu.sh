@@ -1,18 +1,16 @@
 #!/usr/bin/env bash
 # The GPU benchmark set in one device call (about 9 minutes on an H100/H200, compiles included):
 #   bash benchmarks/gpu.sh OUTDIR
-# In order of what is least known (benchmarks/RESULTS.md, session 11):
-# 1. vmapped beam-25 decoding over 1,024 goals: the ancestry cache layout (the GPU default since
-#    session 11: 14,841 trajectories/s on an H200) against three variants of it, ancestry-prefix
-#    (attention reads only the positions written so far, by 16s), ancestry-bf16 (keys/values in
-#    bfloat16) and both at once; if one wins, move it into decode/cache.py with a test against the
-#    float32 layout;
-# 2. an op profile of the training step (where its 24.7 ms go on a GPU: kernels or launch gaps);
-# 3. training throughput against the eqx.nn.MultiheadAttention reference, with ours on one flat
-#    parameter vector (--flat-params: the optimiser's update as a few kernels) and as the library
-#    trains (per-array optimiser state); if flat wins clearly, adopt optax.flatten in train/loop.py;
-# 4. the public rows of benchmarks/decode.py (stream_step, generate, naive, batched) with the
-#    ancestry default.
+# In order of what is least known (benchmarks/RESULTS.md, session 13):
+# 1. vmapped beam-25 decoding over 1,024 goals: the GPU default (ancestry layout, attention over
+#    the first 16/32/48/64 positions: 16,039 trajectories/s on an H100 in session 13) against
+#    reading every position (ancestry-whole) and bf16 keys/values (ancestry-bf16, not yet run);
+# 2. an op profile of the training step;
+# 3. training throughput against the eqx.nn.MultiheadAttention reference: ours on one flat
+#    parameter vector (--flat-params: 2.91-2.94x on an H100; with --fused-kernel on 3.34-3.46x)
+#    and as the library trains (per-array optimiser state, 1.15x); next: optax.flatten in
+#    train/loop.py, measured here against these rows;
+# 4. the public rows of benchmarks/decode.py (stream_step, generate, naive, batched).
 # Run nothing else on the machine meanwhile (simulating a dataset on its cores slowed both models
 # ~1.8x in session 5). Each command has its own time limit so that one failure or hang leaves the
 # rest measured. The paper-config plateau run is benchmarks/gpu_plateau.sh; the shipped recipe
@@ -23,7 +21,7 @@ mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 log="$out/log.txt"
 (nvidia-smi --query-gpu=name --format=csv,noheader; python3 -c "import jax; print('jax', jax.__version__)") | tee "$log"
-for variant in ancestry ancestry-prefix ancestry-bf16 ancestry-prefix-bf16; do
+for variant in ancestry ancestry-whole ancestry-bf16; do
   timeout 70 python3 benchmarks/decode_breakdown.py --variant "$variant" --batch 1024 --repeat 5 2>&1 | tail -1 | tee -a "$log"
 done
 timeout 120 python3 benchmarks/profile_ops.py train --out "$out/profile_train" --top 40 2>&1 | tail -41 | tee -a "$log"

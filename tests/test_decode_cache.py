@@ -113,3 +113,30 @@ def test_input_major_decoder_computes_the_same_function():
     times = jnp.arange(9)
     for a, b in zip(prepared(tokens, times, z), decoder(tokens, times, z), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+
+
+def test_prefix_attention_equals_whole_cache_attention(monkeypatch):
+    """The ancestry layout's attention over the first chunks of positions that hold 0 .. p
+    (``ANCESTRY_PREFIX_CHUNK``, a switch on p) equals attention over every position."""
+    from guided_jax.decode import cache as cache_module
+    from guided_jax.decode.cache import decode_beams, tile_beams
+
+    config = dataclasses.replace(tiny_config(3), velocity_tokens=True)
+    decoder = init_model(config, space="ee", robot="panda", key=jax.random.key(11)).cvae.decoder
+    z = jax.random.normal(jax.random.key(12), (config.num_latents, config.latent_dim))
+    horizon, beams = 14, 3
+    cache, _, _ = init_cache(decoder, z, jnp.zeros(3), jnp.ones(3), horizon, horizon)
+    tokens = jax.random.normal(jax.random.key(13), (horizon - 2, beams, 3))
+    parents = jax.random.randint(jax.random.key(14), (horizon - 2, beams), 0, beams)
+    monkeypatch.setattr(cache_module, "ANCESTRY_CACHE", True)
+    outputs = {}
+    for chunk in (None, 4):  # 4: positions 0-3, 0-7, 0-11, 0-13 by the step
+        monkeypatch.setattr(cache_module, "ANCESTRY_PREFIX_CHUNK", chunk)
+        batched, means = tile_beams(cache, beams), []
+        for j in range(horizon - 2):
+            batched, mean, std = decode_beams(decoder, batched, tokens[j], parents[j])
+            means.append((mean, std))
+        outputs[chunk] = means
+    for (mean, std), (whole_mean, whole_std) in zip(outputs[4], outputs[None], strict=True):
+        np.testing.assert_allclose(mean, whole_mean, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(std, whole_std, rtol=1e-5, atol=1e-6)

@@ -110,6 +110,25 @@ def _self_attention(block: ResidualAttention, h, x, keys, values, p):
     return _residual(block, h, attention.out(mixed.reshape(h.shape)))
 
 
+# Ancestry-layout attention reads only the first 16, 32, ... positions, the fewest chunks that
+# hold 0 .. p (a ``lax.switch`` on the position): on an H100, vmapped over 1,024 / 8,192 goals at
+# beam 25, 64.0 against 72.6 ms and 408 against 542 ms (benchmarks/RESULTS.md, session 13).
+# None (or a chunk >= the capacity): every position is read.
+ANCESTRY_PREFIX_CHUNK: int | None = 16
+
+
+def _self_attention_prefix(block: ResidualAttention, h, x, keys, values, ancestors, p):
+    """:func:`_self_attention_ancestry` over the first ``ANCESTRY_PREFIX_CHUNK`` multiple of
+    positions that holds 0 .. p (masked positions beyond p contribute exactly 0 either way)."""
+    chunk, size = ANCESTRY_PREFIX_CHUNK, keys.shape[0]
+    if not chunk or chunk >= size:
+        return _self_attention_ancestry(block, h, x, keys, values, ancestors, p)
+    lengths = [min(n, size) for n in range(chunk, size + chunk, chunk)]
+    branches = [lambda n=n: _self_attention_ancestry(block, h, x, keys[:n], values[:n], ancestors[:, :n], p)
+                for n in lengths]  # fmt: skip
+    return jax.lax.switch(p // chunk, branches)  # switch clamps the index to the last branch
+
+
 def _self_attention_ancestry(block: ResidualAttention, h, x, keys, values, ancestors, p):
     """:func:`_self_attention` of beams (B, D) onto ``keys``/``values`` (S, B, H, dh) in the
     ancestry layout: beam b's position s is row ``ancestors[b, s]`` (B, S)."""
@@ -183,7 +202,7 @@ def _advance(decoder: Decoder, cache: DecoderCache, token, time, parent=None):
             kv = kv.astype(keys[i].dtype)  # float32; a narrower cache (benchmarks) stores rounded rows
             keys[i] = jax.lax.dynamic_update_slice(keys[i], kv[None, ..., 0, :, :], at)
             values[i] = jax.lax.dynamic_update_slice(values[i], kv[None, ..., 1, :, :], at)
-            h = _self_attention_ancestry(block, h, x, keys[i], values[i], ancestors, p)
+            h = _self_attention_prefix(block, h, x, keys[i], values[i], ancestors, p)
         else:
             if parent is None:
                 keys[i], values[i] = _write(keys[i], kv[..., 0, :, :], p), _write(values[i], kv[..., 1, :, :], p)
