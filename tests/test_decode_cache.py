@@ -133,8 +133,9 @@ def test_prefix_attention_equals_whole_cache_attention(monkeypatch):
     for chunk in (None, 4):  # 4: positions 0-3, 0-7, 0-11, 0-13 by the step
         monkeypatch.setattr(cache_module, "ANCESTRY_PREFIX_CHUNK", chunk)
         batched, means = tile_beams(cache, beams), []
+        step = jax.jit(lambda *args: decode_beams(*args))  # a fresh trace: the chunk is read when traced
         for j in range(horizon - 2):
-            batched, mean, std = decode_beams(decoder, batched, tokens[j], parents[j])
+            batched, mean, std = step(decoder, batched, tokens[j], parents[j])
             means.append((mean, std))
         outputs[chunk] = means
     for (mean, std), (whole_mean, whole_std) in zip(outputs[4], outputs[None], strict=True):
