@@ -6,13 +6,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import beam_decoding_problem
 
 import guided_jax as gj
 from guided_jax.decode import cache as cache_module
 from guided_jax.decode import cpu_kernel
-from guided_jax.decode.cache import decode_beams, init_cache, select_beams, tile_beams
+from guided_jax.decode.cache import decode_beams, select_beams, tile_beams
 from guided_jax.model import init_model, tiny_config
-from guided_jax.model.attention import input_major
 
 pytestmark = pytest.mark.skipif(not cpu_kernel.available(), reason="no C++ compiler for the CPU kernel")
 
@@ -30,13 +30,9 @@ VARIANTS = [
 def test_kernel_beam_steps_equal_the_xla_beam_steps(variant, monkeypatch):
     """Beams continued from shuffled parents, step by step to the cache's last position: the
     kernel's predictive equals the XLA ancestry layout's, and so does the ancestor table."""
-    config = dataclasses.replace(tiny_config(3), **variant)
-    decoder = input_major(init_model(config, space="ee", robot="panda", key=jax.random.key(0)).cvae.decoder)
-    z = jax.random.normal(jax.random.key(1), (config.num_latents, config.latent_dim))
     horizon, beams = 12, 5
-    cache, _, _ = init_cache(decoder, z, jnp.zeros(3), jnp.ones(3), horizon, horizon)
-    tokens = jax.random.normal(jax.random.key(2), (horizon - 2, beams, 3))
-    parents = jax.random.randint(jax.random.key(3), (horizon - 2, beams), 0, beams)
+    decoder, cache, tokens, parents = beam_decoding_problem(dataclasses.replace(tiny_config(3), **variant), horizon,
+                                                            beams, seed=0)  # fmt: skip
     monkeypatch.setattr(cache_module, "CPU_KERNEL", False)
     monkeypatch.setattr(cache_module, "ANCESTRY_CACHE", True)
     xla = tile_beams(cache, beams, decoder)

@@ -118,16 +118,14 @@ def test_input_major_decoder_computes_the_same_function():
 def test_prefix_attention_equals_whole_cache_attention(monkeypatch):
     """The ancestry layout's attention over the first chunks of positions that hold 0 .. p
     (``ANCESTRY_PREFIX_CHUNK``, a switch on p) equals attention over every position."""
+    from helpers import beam_decoding_problem
+
     from guided_jax.decode import cache as cache_module
     from guided_jax.decode.cache import decode_beams, tile_beams
 
-    config = dataclasses.replace(tiny_config(3), velocity_tokens=True)
-    decoder = init_model(config, space="ee", robot="panda", key=jax.random.key(11)).cvae.decoder
-    z = jax.random.normal(jax.random.key(12), (config.num_latents, config.latent_dim))
     horizon, beams = 14, 3
-    cache, _, _ = init_cache(decoder, z, jnp.zeros(3), jnp.ones(3), horizon, horizon)
-    tokens = jax.random.normal(jax.random.key(13), (horizon - 2, beams, 3))
-    parents = jax.random.randint(jax.random.key(14), (horizon - 2, beams), 0, beams)
+    config = dataclasses.replace(tiny_config(3), velocity_tokens=True)
+    decoder, cache, tokens, parents = beam_decoding_problem(config, horizon, beams, seed=11)
     monkeypatch.setattr(cache_module, "ANCESTRY_CACHE", True)
     outputs = {}
     for chunk in (None, 4):  # 4: positions 0-3, 0-7, 0-11, 0-13 by the step
