@@ -347,13 +347,12 @@ void scores_any(const Attention& a, const float* q, const float* own, float* sc)
 void attend_any(const Attention& a, const float* q, const float* own, float* sc, float* mixed) {
   const int64_t n = a.p + 1, D = a.H * a.dh;
   scores_any(a, q, own, sc);
-  for (int64_t r = 0; r < a.B * a.H; ++r) {  // softmax of each (beam, head) row, normalised
-    float* row = sc + r * n;
-    float top = row[0];
-    for (int64_t t = 1; t < n; ++t) top = std::max(top, row[t]);
-    for (int64_t t = 0; t < n; ++t) row[t] = fast_exp(row[t] - top);
-    const float inv = 1.0f / sum8(row, n);
-    for (int64_t t = 0; t < n; ++t) row[t] *= inv;
+  float totals[256];  // H <= 256 (checked)
+  for (int64_t b = 0; b < a.B; ++b) {  // each (beam, head) row, then normalised
+    float* rows = sc + b * a.H * n;
+    softmax_rows(rows, n, a.H, totals);
+    for (int64_t h = 0; h < a.H; ++h)
+      for (int64_t t = 0; t < n; ++t) rows[h * n + t] /= totals[h];
   }
   for (int64_t i = 0; i < a.B * D; ++i) mixed[i] = 0.0f;
   for (int64_t t = 0; t < n; ++t)
@@ -562,10 +561,16 @@ ffi::Error BeamStepImpl(ffi::AnyBuffer weights, ffi::AnyBuffer token, ffi::AnyBu
   thread_local Scratch scratch;
   scratch.reserve(m);
   const FlushDenormals flush;
+  Weights w;
+  const float* read_from = nullptr;
   for (int64_t n = 0; n < batch.count; ++n) {
     for (int i = 0; i < 11; ++i) at[i] = batch.offset(inputs[i].buffer.dimensions(), inputs[i].core_size, n);
-    const Weights w = read_weights(m, weights.typed_data<float>() + at[0]);
-    if (w.size != wsize) return ffi::Error::InvalidArgument("beam_step: the packed weights do not match the dims");
+    const float* packed = weights.typed_data<float>() + at[0];
+    if (packed != read_from) {  // unbatched weights (the usual vmap): read once per call
+      w = read_weights(m, packed);
+      read_from = packed;
+      if (w.size != wsize) return ffi::Error::InvalidArgument("beam_step: the packed weights do not match the dims");
+    }
     const int32_t* st = step.typed_data<int32_t>() + at[6];
     const int64_t p = st[0], time = st[1];
     if (p < 0 || p >= S || time < 0 || time >= m.max_horizon)
