@@ -6,10 +6,9 @@
 #    the first 16/32/48/64 positions: 16,039 trajectories/s on an H100 in session 13) against
 #    reading every position (ancestry-whole) and bf16 keys/values (ancestry-bf16, not yet run);
 # 2. an op profile of the training step;
-# 3. training throughput against the eqx.nn.MultiheadAttention reference: ours on one flat
-#    parameter vector (--flat-params: 2.91-2.94x on an H100; with --fused-kernel on 3.34-3.46x)
-#    and as the library trains (per-array optimiser state, 1.15x); next: optax.flatten in
-#    train/loop.py, measured here against these rows;
+# 3. training throughput against the eqx.nn.MultiheadAttention reference, ours as the library
+#    trains since session 14 (one flat parameter vector, the fused attention kernel: 3.34-3.46x
+#    on an H100 in session 13's benchmark form), without the kernel, and per array (1.15x);
 # 4. the public rows of benchmarks/decode.py (stream_step, generate, naive, batched).
 # Run nothing else on the machine meanwhile (simulating a dataset on its cores slowed both models
 # ~1.8x in session 5). Each command has its own time limit so that one failure or hang leaves the
@@ -25,6 +24,7 @@ for variant in ancestry ancestry-whole ancestry-bf16; do
   timeout 70 python3 benchmarks/decode_breakdown.py --variant "$variant" --batch 1024 --repeat 5 2>&1 | tail -1 | tee -a "$log"
 done
 timeout 120 python3 benchmarks/profile_ops.py train --out "$out/profile_train" --top 40 2>&1 | tail -41 | tee -a "$log"
-timeout 120 python3 benchmarks/train.py --steps 20 --flat-params --json "$out/train_flat.json" 2>&1 | tail -4 | tee -a "$log"
-timeout 120 python3 benchmarks/train.py --steps 20 --json "$out/train_gpu_form.json" 2>&1 | tail -4 | tee -a "$log"
+timeout 120 python3 benchmarks/train.py --steps 50 --json "$out/train_library.json" 2>&1 | tail -4 | tee -a "$log"
+timeout 120 python3 benchmarks/train.py --steps 50 --fused-kernel off --json "$out/train_unfused.json" 2>&1 | tail -4 | tee -a "$log"
+timeout 120 python3 benchmarks/train.py --steps 20 --per-array --fused-kernel off --json "$out/train_per_array.json" 2>&1 | tail -4 | tee -a "$log"
 timeout 200 python3 benchmarks/decode.py --batch 1024 --repeat 10 --json "$out/decode_gpu.json" 2>&1 | tail -14 | tee -a "$log"

@@ -32,7 +32,6 @@ import os
 import platform
 import time
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -78,8 +77,9 @@ def train_row(config_name: str, space: str, n_devices: int | None, batch: int, h
     model = init_model(model_config, space=space, robot="panda", normalizer=Normalizer.fit(x), key=jax.random.key(0))
     cfg = TrainConfig(steps=steps, batch_size=batch).resolved(space)
     mesh = None if n_devices is None else dist.local_mesh(n_devices)
-    optimizer, step_fn = make_train_step(cfg, jnp.asarray(x) if mesh is None else x, mesh)
-    state = (model, optimizer.init(eqx.filter(model.cvae, eqx.is_array)), init_multipliers())
+    optimizer, step_fn, vector = make_train_step(cfg, jnp.asarray(x) if mesh is None else x, model, mesh)
+    params = vector.flatten(model.cvae)
+    state = (params, optimizer.init(params), init_multipliers())
     if mesh is not None:
         state = dist.replicate(state, mesh)
 

@@ -11,8 +11,11 @@ positions, holding a copy of our weights (``from_cvae``), so both compute the sa
 
 A step is the optimisation of ``guided_jax.train.loop.make_train_step`` on a fixed batch:
 ``elbo_terms`` vmapped over the trajectories, ``loss = rec * n_rec + kl * n_kl``, forward and
-backward with ``eqx.filter_value_and_grad``, ``optax.radam(5e-4)``, ``eqx.apply_updates``, all
-in one ``eqx.filter_jit`` (no batch sampling, mixup or multiplier update). Data are random
+backward, ``optax.radam(5e-4)`` and the parameter update, all in one compiled function (no batch
+sampling, mixup or multiplier update). Ours trains one flat parameter vector as the library does
+(``make_flat_step``; ``--per-array``: an optimiser state per array, ``make_step``), with the
+attention as the library trains (``--fused-kernel auto``: the Pallas kernel on GPUs); the
+reference always per array (``eqx.filter_value_and_grad``, ``eqx.apply_updates``). Data are random
 normal (already normalised), (batch, horizon, d). Each model runs 3 warm-up steps (the first
 compiles), then ``--steps`` timed steps, each ended by ``jax.block_until_ready``; the two
 models alternate step by step, so background load falls on both alike. ``ms/step`` is the
@@ -30,13 +33,13 @@ import time
 
 import equinox as eqx
 import jax
-import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
 from reference_model import count_parameters, from_cvae  # benchmarks/ is on sys.path when run as a script
 
 from guided_jax.model import CVAE, attention, named_config
+from guided_jax.train.loop import ParameterVector
 from guided_jax.train.losses import elbo_terms
 
 WARMUP = 3
@@ -63,21 +66,20 @@ def make_step(optimizer: optax.GradientTransformation, n_rec: int, n_kl: int):
 
 
 def make_flat_step(optimizer: optax.GradientTransformation, n_rec: int, n_kl: int, cvae):
-    """:func:`make_step` over one flat parameter vector: ``(step, flat)`` with ``step(flat,
-    opt_state, x, key) -> (flat, opt_state, loss)``. The optimiser's update and the parameter
-    addition are then a few kernels over 64k floats instead of several per parameter array
-    (~900 ops per step on this CPU), which matters where each kernel launch costs microseconds."""
-    params, static = eqx.partition(cvae, eqx.is_array)
-    flat, unravel = jax.flatten_util.ravel_pytree(params)
+    """:func:`make_step` over one flat parameter vector, as ``train/loop.py`` trains
+    (``ParameterVector``): ``(step, flat)`` with ``step(flat, opt_state, x, key) -> (flat,
+    opt_state, loss)``. The optimiser's update and the parameter addition are then a few kernels
+    over 64k floats instead of several per parameter array (~900 ops per step on this CPU)."""
+    vector = ParameterVector(cvae)
 
     @jax.jit
     def step(f, opt_state, x, key):
-        loss_of_flat = lambda f: elbo_loss(eqx.combine(unravel(f), static), x, key, n_rec, n_kl)[0]  # noqa: E731
+        loss_of_flat = lambda f: elbo_loss(vector.module(f), x, key, n_rec, n_kl)[0]  # noqa: E731
         loss, grads = jax.value_and_grad(loss_of_flat)(f)
         updates, opt_state = optimizer.update(grads, opt_state, f)
         return f + updates, opt_state, loss
 
-    return step, flat
+    return step, vector.flatten(cvae)
 
 
 def cast(tree, dtype):
@@ -98,8 +100,8 @@ def add_attention_options(parser: argparse.ArgumentParser) -> None:
         default="auto",
         help="our attention's hand-written backward (auto: on CPU only)",
     )
-    parser.add_argument("--fused-kernel", choices=["auto", "on", "off"], default="off",
-                        help="our attention as one Pallas kernel per head (auto: on GPUs)")  # fmt: skip
+    parser.add_argument("--fused-kernel", choices=["auto", "on", "off"], default="auto",
+                        help="our attention as one Pallas kernel per head (auto: on GPUs, as the library)")  # fmt: skip
 
 
 def apply_attention_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
@@ -122,8 +124,9 @@ def main() -> None:
     parser.add_argument("--dtype", default="float32", choices=["float32"])
     parser.add_argument("--seed", type=int, default=0)
     add_attention_options(parser)
-    parser.add_argument("--flat-params", action="store_true",
-                        help="ours trains one flat parameter vector (make_flat_step); the reference as is")  # fmt: skip
+    parser.add_argument("--per-array", action="store_true",
+                        help="ours with an optimiser state per parameter array (make_step, the library "
+                             "before session 14), not one flat vector (make_flat_step, as the library)")  # fmt: skip
     parser.add_argument("--json", default="benchmarks/out/train.json")
     args = parser.parse_args()
     if args.steps < 1 or args.batch < 1:
@@ -163,7 +166,7 @@ def main() -> None:
     n_rec, n_kl = (args.horizon - 2) * config.data_dim, config.num_latents * config.latent_dim
     state, step_fns, times, losses = {}, {}, {}, {}
     for name, model in models.items():
-        if name == "ours" and args.flat_params:
+        if name == "ours" and not args.per_array:
             step_fns[name], flat = make_flat_step(optimizer, n_rec, n_kl, model)
             state[name] = (flat, optimizer.init(flat))
         else:
@@ -211,7 +214,8 @@ def main() -> None:
 
     print(f"\n{args.config} config, batch {args.batch} x {args.horizon} x {args.data_dim}, {args.dtype}, "
           f"{jax.default_backend()} ({devices[0]}), median of {args.steps} steps"
-          f"{', ours on one flat parameter vector' if args.flat_params else ''}")  # fmt: skip
+          f"{', ours with per-array optimiser state' if args.per_array else ''}, "
+          f"fused attention {attention._fused()}")  # fmt: skip
     print(
         f"{'model':10s} {'params':>8s} {'compile s':>10s} {'ms/step':>9s} {'min ms':>8s} {'traj/s':>9s} {'loss':>10s}"
     )

@@ -143,7 +143,8 @@ def train(name: str, args: argparse.Namespace) -> None:
     # every field a recipe shares with TrainConfig (learning rate, thresholds, seed, ...) passes as it is
     shared = ({f.name for f in dataclasses.fields(TrainConfig)} & recipe_keys) - {"steps"}
     cfg = TrainConfig(**{k: getattr(recipe, k) for k in shared}, steps=args.steps or recipe.steps,
-                      eval_every=args.eval_every)  # fmt: skip
+                      eval_every=args.eval_every,
+                      fused_attention={"auto": None, "on": True, "off": False}[args.fused_attention])  # fmt: skip
     started = time.perf_counter()
     run_training(
         (train_x, val_x), space=recipe.space, model_config=model_config,
@@ -279,15 +280,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", action="append", default=[], help="override a recipe/model field: key=json")
     parser.add_argument("--suffix", default="", help="run folder runs/<name>-<suffix> (for variants)")
     parser.add_argument("--quiet", action="store_true")
-    parser.add_argument("--fused-attention", action="store_true",
-                        help="train with the Pallas attention kernel (model/fused_attention.py; for GPUs)")  # fmt: skip
+    parser.add_argument("--fused-attention", choices=("auto", "on", "off"), default="auto",
+                        help="attention in the training step as one Pallas kernel (auto: on GPUs)")  # fmt: skip
     args = parser.parse_args(argv)
     global BACKEND
     BACKEND = args.backend
-    if args.fused_attention:
-        from guided_jax.model import attention
-
-        attention.FUSED_KERNEL = True  # read when the training step is traced
     names = list(RECIPES) if "all" in args.names else args.names
     for name in names:
         {"data": data, "train": train, "install": install, "card": card}[args.action](name, args)

@@ -48,6 +48,7 @@ def worker_one_host(tmp: Path) -> None:
     import guided_jax as gj
     from guided_jax import distributed as dist
     from guided_jax.cli import main
+    from guided_jax.model import Normalizer, init_model, named_config
     from guided_jax.train import TrainConfig
     from guided_jax.train.loop import make_train_step
 
@@ -60,8 +61,11 @@ def worker_one_host(tmp: Path) -> None:
     assert main([*TRAIN_ARGS, "--data", str(tmp / "one.npz"), "--out", str(tmp / "run_one")]) == 0
     assert main([*TRAIN_ARGS, "--data", str(tmp / "one.npz"), "--out", str(tmp / "run_four"), "--devices", "4"]) == 0
     errors = {}
+    x = np.zeros((16, 4, 3), np.float32)
+    model = init_model(named_config("tiny", 3), space="ee", robot="panda", normalizer=Normalizer.fit(x),
+                       key=jax.random.key(0))  # fmt: skip
     try:
-        make_train_step(TrainConfig(batch_size=6).resolved("ee"), np.zeros((16, 4, 3), np.float32), dist.local_mesh(4))
+        make_train_step(TrainConfig(batch_size=6).resolved("ee"), x, model, dist.local_mesh(4))
     except ValueError as err:
         errors["batch"] = str(err)
     (tmp / "errors.json").write_text(json.dumps(errors))

@@ -8,6 +8,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 import guided_jax as gj
@@ -20,12 +21,13 @@ from guided_jax.train import (
     gaussian_nll,
     init_multipliers,
     kl_diag_gaussians,
+    loop,
     reconstruction_errors,
     train,
     update_multipliers,
 )
 from guided_jax.train.evaluate import greedy_decode
-from guided_jax.train.loop import learning_rate
+from guided_jax.train.loop import ParameterVector, learning_rate, make_train_step
 from guided_jax.train.losses import beta_weighted
 
 FAST = dict(eval_size=4, batch_size=8, learning_rate=3e-3)
@@ -88,7 +90,9 @@ def test_violated_constraint_raises_its_multiplier():
 
 def test_tiny_model_overfits_a_handful_of_trajectories(tmp_path, trajectories):
     x = trajectories.ee[:4]
-    cfg = TrainConfig(steps=600, eval_every=600, rec_threshold=-6.0, **FAST)
+    # lr 1e-3, not FAST's 3e-3: at 3e-3 the run is chaotic, and float rounding alone (XLA's threads,
+    # the parameter layout) moved the teacher-forced error after 600 steps between 0.004 and 0.022 m
+    cfg = TrainConfig(steps=600, eval_every=600, rec_threshold=-6.0, **{**FAST, "learning_rate": 1e-3})
     untrained = gj.model.init_model(tiny_config(3), space="ee", robot="panda", key=jax.random.key(0))
     untrained = eqx.tree_at(lambda m: m.normalizer, untrained, gj.model.Normalizer.fit(x))
     model = train((x, x), space="ee", model_config=tiny_config(3), train_config=cfg, out=tmp_path / "run")
@@ -156,6 +160,62 @@ def test_resume_after_interruption_gives_identical_parameters(tmp_path, trajecto
     with pytest.raises(ValueError, match="other settings"):
         train(trajectories, space="ee", model_config=tiny_config(3), train_config=other, out=tmp_path / "b",
               split=split)  # fmt: skip
+
+
+def test_checkpoint_of_an_older_format_is_refused_clearly(tmp_path, trajectories, monkeypatch):
+    from guided_jax.model.io import ModelFormatError
+    from guided_jax.train import loop
+
+    cfg = TrainConfig(steps=20, eval_every=10, **FAST)
+    monkeypatch.setattr(loop, "CHECKPOINT_FORMAT", 1)  # as written before the flat parameter vector
+    train(trajectories, space="ee", model_config=tiny_config(3), train_config=cfg, out=tmp_path, split=(None, 4, 4))
+    monkeypatch.undo()
+    with pytest.raises(ModelFormatError, match="format 1 .* resumes format 2"):
+        train(trajectories, space="ee", model_config=tiny_config(3), train_config=dataclasses.replace(cfg, steps=30),
+              out=tmp_path, split=(None, 4, 4))  # fmt: skip
+
+
+def test_parameter_vector_round_trips_the_cvae(trajectories):
+    model = gj.model.init_model(tiny_config(3), space="ee", robot="panda", key=jax.random.key(0))
+    vector = ParameterVector(model.cvae)
+    flat = vector.flatten(model.cvae)
+    assert flat.shape == (vector.size,) and vector.size == sum(a.size for a in jax.tree.leaves(model.cvae))
+    assert eqx.tree_equal(vector.module(flat), model.cvae)
+    assert float(vector.flatten(vector.module(flat + 1.0)).sum()) == pytest.approx(float(flat.sum()) + vector.size)
+
+
+@pytest.mark.parametrize("fused", [False, True])
+def test_flat_training_step_equals_a_per_array_step(trajectories, fused):
+    """The library's step (one flat vector, optionally the Pallas attention, interpreted here)
+    against the plain per-array optimisation it replaced, from the same batch and noise."""
+    x = jnp.asarray(trajectories.ee[:8])
+    model = gj.model.init_model(tiny_config(3), space="ee", robot="panda", normalizer=gj.model.Normalizer.fit(x),
+                                key=jax.random.key(0))  # fmt: skip
+    cfg = TrainConfig(fused_attention=fused, **FAST).resolved("ee")
+    optimizer, step_fn, vector = make_train_step(cfg, x, model)
+    lam = init_multipliers()
+    params, state = vector.flatten(model.cvae), optimizer.init(vector.flatten(model.cvae))
+    for step in range(2):
+        params, state, lam_out, metrics = step_fn(params, state, lam, jnp.asarray(step))
+
+    data_key, noise_key = jax.random.split(jax.random.key(cfg.seed))
+    c, cvae = model.config, model.cvae
+    per_array = optax.radam(cfg.learning_rate, b1=cfg.betas[0], b2=cfg.betas[1])
+    ref_state = per_array.init(eqx.filter(cvae, eqx.is_array))
+    for step in range(2):
+        batch = model.normalizer.encode(x[loop._batch_indices(data_key, step, x.shape[0], cfg.batch_size)])
+        keys = jax.random.split(jax.random.fold_in(noise_key, step), batch.shape[0])
+
+        def loss(cvae, batch=batch, keys=keys):
+            rec, kl = jax.vmap(lambda xi, ki: elbo_terms(cvae, xi, key=ki))(batch, keys)
+            return rec.mean() * (x.shape[1] - 2) * c.data_dim + kl.mean() * c.num_latents * c.latent_dim
+
+        ref_loss, grads = eqx.filter_value_and_grad(loss)(cvae)
+        updates, ref_state = per_array.update(grads, ref_state, eqx.filter(cvae, eqx.is_array))
+        cvae = eqx.apply_updates(cvae, updates)
+    np.testing.assert_allclose(float(metrics["loss"]), float(ref_loss), rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(vector.module(params)), jax.tree.leaves(cvae), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
 
 
 def test_cosine_schedule_decays_to_its_final_fraction_and_pins_the_steps(tmp_path, trajectories):

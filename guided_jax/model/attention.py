@@ -8,7 +8,9 @@ score and mixing einsums run over all heads at once.
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 
 import equinox as eqx
 import jax
@@ -79,9 +81,22 @@ CAUSAL_BLOCK: int | None = None  # queries per block of causal_attend; None: 16 
 CPU_CAUSAL_BLOCK = 16  # measured on CPU: 16 and 8 alike, 32 slower
 # One Pallas kernel per (example, head), forward and backward (``fused_attention``): the
 # (H, n, s) tensors never reach memory. False: off; True: on (on a non-GPU backend in Pallas'
-# interpreter, for tests); None: on GPUs. Off by default: on an H200 it trained the paper config
-# 1.18x faster than the eqx reference (session 11), no better than the plain form's 1.17x.
+# interpreter, for tests); None: on GPUs. Off by default outside training: on an H200 it trained
+# the paper config 1.18x faster than the eqx reference with per-array parameters (session 11), no
+# better than the plain form's 1.17x; the training step sets it (TrainConfig.fused_attention), where
+# with one flat parameter vector it gave 3.34-3.46x against 2.91-2.94x on an H100 (session 13).
 FUSED_KERNEL: bool | None = False
+
+
+@contextlib.contextmanager
+def fused_kernel(enabled: bool | None) -> Iterator[None]:
+    """``FUSED_KERNEL`` set to ``enabled`` inside the block (for code traced there), then restored."""
+    global FUSED_KERNEL
+    saved, FUSED_KERNEL = FUSED_KERNEL, enabled
+    try:
+        yield
+    finally:
+        FUSED_KERNEL = saved
 
 
 def _on_cpu() -> bool:

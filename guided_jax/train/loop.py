@@ -5,6 +5,11 @@ the best validation score, ``TrainConfig.checkpoint_metric``; a ``save_model`` f
 ``last.ckpt`` (model, optimiser state, multipliers and step; an interrupted run resumes from it).
 Batches depend only on the seed and the step number, so a resumed run reaches the same
 parameters as an uninterrupted one.
+
+The step trains one flat vector of the CVAE's parameters (``ParameterVector``), and the
+optimiser's state is over that vector: RAdam and the parameter update are then a few kernels
+over ~64k floats, not several per parameter array (~300 arrays in the paper config). On an H100
+that took the paper config's step from 30.8 to 10.6 ms (benchmarks/RESULTS.md, session 13).
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from typing import Any
 
 import equinox as eqx
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -28,6 +34,7 @@ from tqdm.auto import tqdm
 
 from guided_jax import distributed as dist
 from guided_jax.data.dataset import Dataset, write_atomically
+from guided_jax.model import attention
 from guided_jax.model.config import ModelConfig
 from guided_jax.model.io import ModelFormatError, model_like, read_pytree, save_model, write_pytree
 from guided_jax.model.trained import Normalizer, TrajectoryModel, init_model
@@ -67,6 +74,9 @@ class TrainConfig:
     # m or rad). Late in a run the KL can rise above xi_kl while the reconstruction still
     # improves, so the NLL's best step can come long before the best reconstruction's.
     checkpoint_metric: str = "val_nll"
+    # attention in the training step as one Pallas kernel per head (model/fused_attention.py);
+    # None: on GPUs. It changes how, not what, the step computes (a resumed run may differ).
+    fused_attention: bool | None = None
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -127,8 +137,32 @@ def _mixup(key, x, alpha: float):
     return weight * x + (1 - weight) * x[jax.random.permutation(k2, x.shape[0])]
 
 
-def make_train_step(cfg: TrainConfig, train_x: jax.Array, mesh: Mesh | None = None):
-    """The jit-compiled step ``(model, opt_state, lam, step) -> (model, opt_state, lam, metrics)``.
+class ParameterVector:
+    """The float arrays of an Equinox module (the CVAE) as one float32 vector (P,), and back.
+
+    ``flatten(module)`` -> (P,); ``module(flat)`` is the module with those parameters (its static
+    fields and any non-float arrays as in the module given here).
+    """
+
+    def __init__(self, module: eqx.Module):
+        params, self._static = eqx.partition(module, eqx.is_inexact_array)
+        if any(leaf.dtype != jnp.float32 for leaf in jax.tree.leaves(params)):
+            raise ValueError("ParameterVector needs float32 parameters")
+        flat, self._unravel = jax.flatten_util.ravel_pytree(params)
+        self.size = flat.shape[0]
+
+    def flatten(self, module: eqx.Module) -> jax.Array:
+        return jax.flatten_util.ravel_pytree(eqx.filter(module, eqx.is_inexact_array))[0]
+
+    def module(self, flat: jax.Array):
+        return eqx.combine(self._unravel(flat), self._static)
+
+
+def make_train_step(cfg: TrainConfig, train_x: jax.Array, model: TrajectoryModel, mesh: Mesh | None = None):
+    """``(optimizer, step_fn, vector)``: the jit-compiled step ``step_fn(params, opt_state, lam,
+    step) -> (params, opt_state, lam, metrics)`` on the CVAE's flat parameters ``params =
+    vector.flatten(model.cvae)`` (a ``ParameterVector``; ``opt_state = optimizer.init(params)``).
+    ``model`` gives the structure and the normaliser, which the step applies to each batch.
 
     With ``mesh`` (``guided_jax.distributed``): data parallel. Each step's batch is split along
     the mesh's ``data`` axis (each process puts only its own rows on its devices), the model,
@@ -136,9 +170,10 @@ def make_train_step(cfg: TrainConfig, train_x: jax.Array, mesh: Mesh | None = No
     reduces the gradients across devices. ``step`` is then a Python int, and the batch is the
     same as without a mesh: the index draw is the same computation, on the host's CPU.
     """
-    optimizer = _optimizer(cfg)
+    optimizer, vector = _optimizer(cfg), ParameterVector(model.cvae)
     data_key, noise_key = jax.random.split(jax.random.key(cfg.seed))
-    n = train_x.shape[0]
+    n, normalizer = train_x.shape[0], model.normalizer
+    fused = jax.default_backend() == "gpu" if cfg.fused_attention is None else cfg.fused_attention
 
     def loss_fn(cvae, lam, x, key):
         keys = jax.random.split(key, x.shape[0])
@@ -151,27 +186,28 @@ def make_train_step(cfg: TrainConfig, train_x: jax.Array, mesh: Mesh | None = No
         loss = lam.rec * rec * n_rec + lam.kl * kl * n_kl  # totals: equal multipliers give the ELBO
         return loss, (rec, kl)
 
-    def update(model: TrajectoryModel, opt_state, lam: Multipliers, x, step):
+    def update(params: jax.Array, opt_state, lam: Multipliers, x, step):
         key = jax.random.fold_in(noise_key, step)
         if cfg.mixup:
             x = _mixup(jax.random.fold_in(key, 1), x, cfg.mixup_alpha)
-        x = model.normalizer.encode(x)
-        (loss, (rec, kl)), grads = eqx.filter_value_and_grad(loss_fn, has_aux=True)(model.cvae, lam, x, key)
-        updates, opt_state = optimizer.update(grads, opt_state, eqx.filter(model.cvae, eqx.is_array))
-        cvae = eqx.apply_updates(model.cvae, updates)
+        x = normalizer.encode(x)
+        flat_loss = lambda p: loss_fn(vector.module(p), lam, x, key)  # noqa: E731
+        with attention.fused_kernel(fused):  # read while the step is traced
+            (loss, (rec, kl)), grads = jax.value_and_grad(flat_loss, has_aux=True)(params)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
         lam = update_multipliers(
             lam, jax.lax.stop_gradient(rec), jax.lax.stop_gradient(kl), rec_threshold=cfg.rec_threshold,
             kl_threshold=cfg.kl_threshold, rate=cfg.multiplier_rate, bounds=cfg.multiplier_bounds,
         )  # fmt: skip
-        return eqx.tree_at(lambda m: m.cvae, model, cvae), opt_state, lam, {"loss": loss, "rec": rec, "kl": kl}
+        return params + updates, opt_state, lam, {"loss": loss, "rec": rec, "kl": kl}
 
-    @eqx.filter_jit
-    def step_fn(model: TrajectoryModel, opt_state, lam: Multipliers, step):
-        return update(model, opt_state, lam, train_x[_batch_indices(data_key, step, n, cfg.batch_size)], step)
+    @jax.jit
+    def step_fn(params: jax.Array, opt_state, lam: Multipliers, step):
+        return update(params, opt_state, lam, train_x[_batch_indices(data_key, step, n, cfg.batch_size)], step)
 
     if mesh is None:
-        return optimizer, step_fn
-    return optimizer, _data_parallel(cfg, update, np.asarray(train_x), mesh)
+        return optimizer, step_fn, vector
+    return optimizer, _data_parallel(cfg, update, np.asarray(train_x), mesh), vector
 
 
 def _data_parallel(cfg: TrainConfig, update, train_x: np.ndarray, mesh: Mesh):
@@ -198,21 +234,26 @@ def _data_parallel(cfg: TrainConfig, update, train_x: np.ndarray, mesh: Mesh):
     whole = dist.replicated(mesh)
 
     @eqx.filter_jit
-    def sharded_step(model, opt_state, lam, x, step):
-        out = update(model, opt_state, lam, jax.lax.with_sharding_constraint(x, dist.data_sharding(mesh)), step)
+    def sharded_step(params, opt_state, lam, x, step):
+        out = update(params, opt_state, lam, jax.lax.with_sharding_constraint(x, dist.data_sharding(mesh)), step)
         arrays, static = eqx.partition(out, eqx.is_array)
         return eqx.combine(jax.lax.with_sharding_constraint(arrays, whole), static)
 
-    def step_fn(model: TrajectoryModel, opt_state, lam: Multipliers, step: int):
+    def step_fn(params: jax.Array, opt_state, lam: Multipliers, step: int):
         step = int(step)
         x = dist.shard_rows(train_x[indices(step)[rows]], mesh, batch)  # this process's rows only
-        return sharded_step(model, opt_state, lam, x, jnp.asarray(step, jnp.int32))
+        return sharded_step(params, opt_state, lam, x, jnp.asarray(step, jnp.int32))
 
     return step_fn
 
 
+# 2: the optimiser state is over one flat parameter vector (ParameterVector); 1 (no field): per array
+CHECKPOINT_FORMAT = 2
+
+
 def _ckpt_header(model_header: dict, cfg: TrainConfig, step: int, best: float) -> dict:
-    return {"kind": "checkpoint", "model": model_header, "train_config": _jsonable(cfg), "step": step, "best": best}
+    return {"kind": "checkpoint", "format": CHECKPOINT_FORMAT, "model": model_header, "train_config": _jsonable(cfg),
+            "step": step, "best": best}  # fmt: skip
 
 
 def _jsonable(cfg) -> dict:
@@ -273,8 +314,8 @@ def train(
     model = init_model(model_config, space=space, robot=robot or "unknown", normalizer=Normalizer.fit(train_np),
                        key=jax.random.key(cfg.seed))  # fmt: skip
     train_x = jnp.asarray(train_np, jnp.float32) if mesh is None else np.asarray(train_np, np.float32)
-    optimizer, step_fn = make_train_step(cfg, train_x, mesh)
-    opt_state = optimizer.init(eqx.filter(model.cvae, eqx.is_array))
+    optimizer, step_fn, vector = make_train_step(cfg, train_x, model, mesh)
+    opt_state = optimizer.init(vector.flatten(model.cvae))
     lam, step, best = init_multipliers(), 0, math.inf
     model_header = {"config": model_config.to_dict(), "space": space, "robot": model.robot}
     if ckpt_path.exists():
@@ -284,8 +325,9 @@ def train(
             _truncate_log(log_path, step)
 
     val_x = jnp.asarray(val_np, jnp.float32)
+    params = vector.flatten(model.cvae)
     if mesh is not None:
-        model, opt_state, lam, val_x = dist.replicate((model, opt_state, lam, val_x), mesh)
+        params, opt_state, lam, val_x, model = dist.replicate((params, opt_state, lam, val_x, model), mesh)
     eval_x = val_x[: cfg.eval_size]
     bar = tqdm(total=cfg.steps, initial=step, disable=not (progress and dist.is_main()), unit="step",
                desc=f"train {out.name}")  # fmt: skip
@@ -293,11 +335,13 @@ def train(
     started = time.perf_counter()
     try:
         while step < cfg.steps:
-            model, opt_state, lam, metrics = step_fn(model, opt_state, lam, jnp.asarray(step) if mesh is None else step)
+            step_arg = jnp.asarray(step) if mesh is None else step
+            params, opt_state, lam, metrics = step_fn(params, opt_state, lam, step_arg)
             step += 1
             window.append(metrics)
             bar.update(1)
             if step % cfg.eval_every == 0 or step == cfg.steps:
+                model = eqx.tree_at(lambda m: m.cvae, model, vector.module(params))
                 rec, kl = validation_terms(model.cvae, model.normalizer.encode(val_x), jax.random.key(1))
                 c = model_config
                 val_nll = float(rec) * (val_x.shape[1] - 2) * c.data_dim + float(kl) * c.num_latents * c.latent_dim
@@ -340,13 +384,23 @@ def train(
     return load_model(best_path)
 
 
+_RESUMABLE_CHANGES = ("fused_attention",)  # settings a resumed run may change: how, not what, it computes
+
+
 def _load_checkpoint(path: Path, model_header: dict, cfg: TrainConfig, like):
     def like_from_header(header):
         if header.get("kind") != "checkpoint":
             raise ModelFormatError(f"{str(path)!r} is not a training checkpoint")
+        if header.get("format", 1) != CHECKPOINT_FORMAT:
+            raise ModelFormatError(
+                f"{str(path)!r} is a checkpoint of format {header.get('format', 1)} (an older guided_jax, "
+                f"optimiser state per parameter array); this version resumes format {CHECKPOINT_FORMAT} only. "
+                "Use another --out, or take the model from its best.gjm"
+            )
         # Fields added to TrainConfig after a checkpoint was written take their defaults.
         defaults = _jsonable(TrainConfig())
-        wanted = {k: v for k, v in _jsonable(cfg).items() if k != "steps" or cfg.lr_schedule != "constant"}
+        wanted = {k: v for k, v in _jsonable(cfg).items()
+                  if k not in _RESUMABLE_CHANGES and (k != "steps" or cfg.lr_schedule != "constant")}  # fmt: skip
         saved = {k: header["train_config"].get(k, defaults[k]) for k in wanted}
         if header["model"] != model_header or saved != wanted:
             raise ValueError(
