@@ -14,7 +14,8 @@ position); ``ancestry-bf16`` (the GPU default with the self-attention keys and v
 bfloat16: half the bytes read per step; rounds the results); ``no-gather``
 (the parents' caches are not gathered: every beam keeps its own); ``no-decode`` (the decoder
 step is replaced by a constant-velocity guess, cache untouched); ``no-score`` (candidates are
-drawn without truncation, via points or obstacle terms). The differences to ``base`` bound each
+drawn without truncation, via points or obstacle terms); ``kernel-no-score`` (the CPU default
+without them: what the scoring costs around the compiled decoder step). The differences to ``base`` bound each
 part's cost; the removal variants' trajectories are meaningless. Compact config, untrained
 weights (speed does not depend on them), beam 25 with 3 sphere obstacles, T = 64.
 """
@@ -33,7 +34,8 @@ import guided_jax.decode.beam as beam
 from guided_jax.decode import generate
 
 VARIANTS = (
-    "base", "kernel", "ancestry", "ancestry-whole", "ancestry-bf16", "no-gather", "no-decode", "no-score"
+    "base", "kernel", "ancestry", "ancestry-whole", "ancestry-bf16", "no-gather", "no-decode", "no-score",
+    "kernel-no-score",
 )  # fmt: skip
 
 
@@ -41,7 +43,7 @@ def _remove(variant: str) -> None:
     import guided_jax.decode.cache as cache
 
     cache.ANCESTRY_CACHE = variant.startswith("ancestry")  # every other variant: the gathered layout
-    cache.CPU_KERNEL = variant == "kernel"  # every other variant: XLA ops
+    cache.CPU_KERNEL = variant.startswith("kernel")  # every other variant: XLA ops
     if variant == "ancestry-whole":
         cache.ANCESTRY_PREFIX_CHUNK = None  # attention reads every position of the cache
     if variant.endswith("bf16"):
@@ -58,7 +60,7 @@ def _remove(variant: str) -> None:
         beam.decode_beams = lambda decoder, cache, tokens, parent=None: decode(decoder, cache, tokens)
     elif variant == "no-decode":
         beam.decode_beams = lambda decoder, cache, tokens, parent=None: (cache, tokens, jnp.full_like(tokens, 0.1))
-    elif variant == "no-score":
+    elif variant.endswith("no-score"):
 
         def draws_only(u, predictive, mean, std, x_t, score, j, cons, norm, kinematics, **_):
             cand = mean[:, None] + std[:, None] * (u - 0.5)
