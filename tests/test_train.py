@@ -162,16 +162,13 @@ def test_resume_after_interruption_gives_identical_parameters(tmp_path, trajecto
               split=split)  # fmt: skip
 
 
-def test_checkpoint_of_an_older_format_is_refused_clearly(tmp_path, trajectories, monkeypatch):
-    from guided_jax.model.io import ModelFormatError
-    from guided_jax.train import loop
+def test_checkpoint_of_an_older_format_is_refused_clearly(tmp_path, trajectories):
+    from guided_jax.model.io import ModelFormatError, write_pytree
 
-    cfg = TrainConfig(steps=20, eval_every=10, **FAST)
-    monkeypatch.setattr(loop, "CHECKPOINT_FORMAT", 1)  # as written before the flat parameter vector
-    train(trajectories, space="ee", model_config=tiny_config(3), train_config=cfg, out=tmp_path, split=(None, 4, 4))
-    monkeypatch.undo()
+    # a checkpoint as written before the flat parameter vector: no "format" in its header
+    write_pytree(tmp_path / "last.ckpt", {"kind": "checkpoint", "step": 10}, {"unused": jnp.zeros(2)})
     with pytest.raises(ModelFormatError, match="format 1 .* resumes format 2"):
-        train(trajectories, space="ee", model_config=tiny_config(3), train_config=dataclasses.replace(cfg, steps=30),
+        train(trajectories, space="ee", model_config=tiny_config(3), train_config=TrainConfig(steps=20, **FAST),
               out=tmp_path, split=(None, 4, 4))  # fmt: skip
 
 
@@ -184,14 +181,31 @@ def test_parameter_vector_round_trips_the_cvae(trajectories):
     assert float(vector.flatten(vector.module(flat + 1.0)).sum()) == pytest.approx(float(flat.sum()) + vector.size)
 
 
-@pytest.mark.parametrize("fused", [False, True])
-def test_flat_training_step_equals_a_per_array_step(trajectories, fused):
-    """The library's step (one flat vector, optionally the Pallas attention, interpreted here)
-    against the plain per-array optimisation it replaced, from the same batch and noise."""
+def _flat_step_problem(trajectories, fused: bool):
     x = jnp.asarray(trajectories.ee[:8])
     model = gj.model.init_model(tiny_config(3), space="ee", robot="panda", normalizer=gj.model.Normalizer.fit(x),
                                 key=jax.random.key(0))  # fmt: skip
     cfg = TrainConfig(fused_attention=fused, **FAST).resolved("ee")
+    return x, model, cfg
+
+
+@pytest.mark.parametrize("fused", [False, True])
+def test_training_step_traces_the_fused_attention_only_when_asked(trajectories, fused):
+    from guided_jax.model import attention
+
+    x, model, cfg = _flat_step_problem(trajectories, fused)
+    optimizer, step_fn, vector = make_train_step(cfg, x, model)
+    params = vector.flatten(model.cvae)
+    jaxpr = str(jax.make_jaxpr(step_fn)(params, optimizer.init(params), init_multipliers(), jnp.asarray(0)))
+    assert ("pallas_call" in jaxpr) == fused
+    assert attention.FUSED_KERNEL is False  # restored after tracing
+
+
+def test_flat_training_step_equals_a_per_array_step(trajectories):
+    """The library's step (one flat parameter vector) against the plain per-array optimisation
+    it replaced, from the same batch and noise (the fused attention's own equality with the plain
+    form: tests/test_model.py)."""
+    x, model, cfg = _flat_step_problem(trajectories, False)
     optimizer, step_fn, vector = make_train_step(cfg, x, model)
     lam = init_multipliers()
     params, state = vector.flatten(model.cvae), optimizer.init(vector.flatten(model.cvae))
@@ -202,17 +216,22 @@ def test_flat_training_step_equals_a_per_array_step(trajectories, fused):
     c, cvae = model.config, model.cvae
     per_array = optax.radam(cfg.learning_rate, b1=cfg.betas[0], b2=cfg.betas[1])
     ref_state = per_array.init(eqx.filter(cvae, eqx.is_array))
-    for step in range(2):
+
+    @eqx.filter_jit
+    def per_array_step(cvae, ref_state, step):
         batch = model.normalizer.encode(x[loop._batch_indices(data_key, step, x.shape[0], cfg.batch_size)])
         keys = jax.random.split(jax.random.fold_in(noise_key, step), batch.shape[0])
 
-        def loss(cvae, batch=batch, keys=keys):
+        def loss(cvae):
             rec, kl = jax.vmap(lambda xi, ki: elbo_terms(cvae, xi, key=ki))(batch, keys)
             return rec.mean() * (x.shape[1] - 2) * c.data_dim + kl.mean() * c.num_latents * c.latent_dim
 
         ref_loss, grads = eqx.filter_value_and_grad(loss)(cvae)
         updates, ref_state = per_array.update(grads, ref_state, eqx.filter(cvae, eqx.is_array))
-        cvae = eqx.apply_updates(cvae, updates)
+        return eqx.apply_updates(cvae, updates), ref_state, ref_loss
+
+    for step in range(2):
+        cvae, ref_state, ref_loss = per_array_step(cvae, ref_state, jnp.asarray(step))
     np.testing.assert_allclose(float(metrics["loss"]), float(ref_loss), rtol=1e-5)
     for a, b in zip(jax.tree.leaves(vector.module(params)), jax.tree.leaves(cvae), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
