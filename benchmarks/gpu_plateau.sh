@@ -10,7 +10,7 @@
 # never at the same time as a timed run. Writes OUTDIR/plateau_log.jsonl (one line per evaluation);
 # an existing runs_gpu/panda-ee-paper-plateau is resumed from its last checkpoint.
 set -euo pipefail
-out=${1:?usage: gpu_plateau.sh OUTDIR MINUTES STEPS [fused|plain]}
+out=${1:?usage: gpu_plateau.sh OUTDIR MINUTES STEPS [fused|plain] [cosine|constant]}
 minutes=${2:?MINUTES}
 steps=${3:?STEPS}
 form=${4:-fused}

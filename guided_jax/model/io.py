@@ -48,6 +48,8 @@ def read_pytree(path: str | os.PathLike, like_from_header) -> tuple[dict[str, An
     header, weights = _read(path)
     try:
         tree = eqx.tree_deserialise_leaves(io.BytesIO(weights), like_from_header(header))
+    except ModelFormatError:
+        raise  # like_from_header's own, already naming the file and the problem
     except (KeyError, ValueError, RuntimeError, TypeError) as err:
         raise ModelFormatError(f"file {str(path)!r} does not match its header: {err}") from err
     return header, tree

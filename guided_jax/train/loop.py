@@ -314,8 +314,7 @@ def train(
     model = init_model(model_config, space=space, robot=robot or "unknown", normalizer=Normalizer.fit(train_np),
                        key=jax.random.key(cfg.seed))  # fmt: skip
     train_x = jnp.asarray(train_np, jnp.float32) if mesh is None else np.asarray(train_np, np.float32)
-    optimizer, step_fn, vector = make_train_step(cfg, train_x, model, mesh)
-    opt_state = optimizer.init(vector.flatten(model.cvae))
+    opt_state = _optimizer(cfg).init(ParameterVector(model.cvae).flatten(model.cvae))
     lam, step, best = init_multipliers(), 0, math.inf
     model_header = {"config": model_config.to_dict(), "space": space, "robot": model.robot}
     if ckpt_path.exists():
@@ -323,6 +322,8 @@ def train(
         step, best = header["step"], header["best"]
         if dist.is_main():
             _truncate_log(log_path, step)
+    # after the checkpoint: the step normalises batches with the normaliser the run saves
+    _, step_fn, vector = make_train_step(cfg, train_x, model, mesh)
 
     val_x = jnp.asarray(val_np, jnp.float32)
     params = vector.flatten(model.cvae)
