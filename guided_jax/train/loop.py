@@ -173,7 +173,6 @@ def make_train_step(cfg: TrainConfig, train_x: jax.Array, model: TrajectoryModel
     optimizer, vector = _optimizer(cfg), ParameterVector(model.cvae)
     data_key, noise_key = jax.random.split(jax.random.key(cfg.seed))
     n, normalizer = train_x.shape[0], model.normalizer
-    fused = jax.default_backend() == "gpu" if cfg.fused_attention is None else cfg.fused_attention
 
     def loss_fn(cvae, lam, x, key):
         keys = jax.random.split(key, x.shape[0])
@@ -192,7 +191,7 @@ def make_train_step(cfg: TrainConfig, train_x: jax.Array, model: TrajectoryModel
             x = _mixup(jax.random.fold_in(key, 1), x, cfg.mixup_alpha)
         x = normalizer.encode(x)
         flat_loss = lambda p: loss_fn(vector.module(p), lam, x, key)  # noqa: E731
-        with attention.fused_kernel(fused):  # read while the step is traced
+        with attention.fused_kernel(cfg.fused_attention):  # read while the step is traced (None: on GPUs)
             (loss, (rec, kl)), grads = jax.value_and_grad(flat_loss, has_aux=True)(params)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         lam = update_multipliers(
