@@ -349,6 +349,30 @@ def test_ancestry_cache_layout_generates_the_same_trajectories(model, search, mo
         np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), rtol=1e-4, atol=1e-5)
 
 
+def test_materialised_candidates_generate_the_same_trajectories(model, monkeypatch):
+    """Beam search with its candidates written to memory before scoring (``beam.MATERIALISE_
+    CANDIDATES``, on by default on CPUs) equals the fused program (vmapped calls of the default
+    beam-search program equal single calls: ``test_cpu_kernel.py``)."""
+    from guided_jax.decode import beam as beam_module
+
+    m, data = model
+    start, goal = jnp.asarray(data.ee[0, 0]), jnp.asarray(data.ee[0, -1])
+    items = [gj.SphereObstacles(0.5 * (start + goal)[None], jnp.array([0.03])),
+             gj.VelocityBounds(jnp.full(3, -0.2), jnp.full(3, 0.2))]  # fmt: skip
+    cons = gj.Constraints.combine(3, items)
+    results = []
+    try:
+        for on in (False, True):
+            monkeypatch.setattr(beam_module, "MATERIALISE_CANDIDATES", on)
+            jax.clear_caches()  # read when the program is traced
+            results.append(generate(m, start, goal, cons, key=jax.random.key(4), beam_size=4, horizon=H))
+    finally:
+        monkeypatch.undo()
+        jax.clear_caches()
+    for a, b in zip(*map(jax.tree.leaves, results), strict=True):
+        np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), rtol=1e-5, atol=1e-6)
+
+
 def _segment_distance(a, b, c):
     """Distance from ``c`` to each segment ``a -> b`` (broadcasting rows)."""
     ab = b - a

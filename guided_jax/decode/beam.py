@@ -146,6 +146,27 @@ def _end_effector_major(x, norm, kinematics):  # x (d, *N) normalised -> (3, *N)
     return point(x)
 
 
+# Candidates written to memory before the penalty and density read them (``_materialised``):
+# beam-25 ``generate`` 6-10 % faster on this CPU (benchmarks/RESULTS.md, session 15; not measured on
+# GPUs). False: off; True: on; None (the default): on CPUs. Read when a program is traced.
+MATERIALISE_CANDIDATES: bool | None = None
+
+
+def _materialise() -> bool:
+    return jax.default_backend() == "cpu" if MATERIALISE_CANDIDATES is None else MATERIALISE_CANDIDATES
+
+
+def _materialised(x, j):
+    """``x`` (..., n), written to memory before its consumers read it. XLA's CPU backend fuses the
+    candidates' cheap final selects into each consumer and, inside the penalty's and density's
+    reductions, recomputed them per sphere and coordinate (~25 times per candidate: 97 of a beam
+    step's ~450 µs, measured); it drops ``optimization_barrier`` before fusing, but cannot fold a
+    ``dynamic_update_slice`` at an offset it does not know (``min(j, 0)``: 0 at every step j >= 1)."""
+    buffer = jnp.zeros((*x.shape[:-1], x.shape[-1] + 1), x.dtype)
+    offset = (0,) * (x.ndim - 1) + (jnp.minimum(j, 0),)
+    return jax.lax.dynamic_update_slice(buffer, x, offset)[..., : x.shape[-1]]
+
+
 def score_predictive(u, predictive: BeamPredictive, mean, std, x_t, score, j, cons, norm, kinematics, *, goal,
                      horizon):  # fmt: skip
     """:func:`score_draws` from the step's :func:`beam_predictive`.
@@ -163,6 +184,8 @@ def score_predictive(u, predictive: BeamPredictive, mean, std, x_t, score, j, co
         both = jax.tree.map(_dimension_major, _both_widths(guided))  # std (d, B, 2), the rest (d, B, 1)
         intervals = jax.tree.map(_dimension_major, predictive.intervals)
         cand = _guided_quantile(_dimension_major(u), both._replace(std=pick(both.std)), jax.tree.map(pick, intervals))
+    if _materialise():
+        cand = _materialised(cand, j)
     obstacles = cons.obstacles
     end_effector = lambda x: _end_effector_major(x, norm, kinematics)  # noqa: E731
 
