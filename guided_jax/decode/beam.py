@@ -147,7 +147,7 @@ def _end_effector_major(x, norm, kinematics):  # x (d, *N) normalised -> (3, *N)
 
 
 # Candidates written to memory before the penalty and density read them (``_materialised``):
-# beam-25 ``generate`` 6-10 % faster on this CPU (benchmarks/RESULTS.md, session 15; not measured on
+# beam-25 ``generate`` 7-13 % faster on this CPU (benchmarks/RESULTS.md, session 15; not measured on
 # GPUs). False: off; True: on; None (the default): on CPUs. Read when a program is traced.
 MATERIALISE_CANDIDATES: bool | None = None
 
