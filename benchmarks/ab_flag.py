@@ -1,6 +1,8 @@
-"""Beam-25 ``generate`` with a module-level switch off (A) and on (B), timed interleaved in one process.
+"""Beam-25 ``generate`` with a module-level switch at two values (default off, A, and on, B), timed
+interleaved in one process.
 
     python benchmarks/ab_flag.py guided_jax.decode.cache CPU_KERNEL --width 64
+    python benchmarks/ab_flag.py guided_jax.decode.cpu_kernel THREADS --values 1 0
     taskset -c 1 python benchmarks/ab_flag.py guided_jax.decode.cache ANCESTRY_CACHE --calls 60
 
 This VM's speed drifts by up to 40 % between processes run minutes apart (benchmarks/RESULTS.md),
@@ -14,6 +16,7 @@ percentile. Problem: ``decode_problem`` (compact config, ``--width``, 3 spheres,
 from __future__ import annotations
 
 import argparse
+import ast
 import importlib
 import time
 
@@ -27,7 +30,9 @@ from guided_jax.decode import generate
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("module", help="the module holding the switch, e.g. guided_jax.decode.cache")
-    parser.add_argument("flag", help="a module-level bool read at trace time, e.g. CPU_KERNEL")
+    parser.add_argument("flag", help="a module-level switch read at trace time, e.g. CPU_KERNEL")
+    parser.add_argument("--values", nargs=2, default=["False", "True"], metavar=("A", "B"),
+                        help="the switch's two values, as Python literals (default False True)")  # fmt: skip
     parser.add_argument("--width", type=int, default=32, help="embed_dim of the compact config")
     parser.add_argument("--beams", type=int, default=25)
     parser.add_argument("--calls", type=int, default=60, help="calls of each program")
@@ -42,20 +47,21 @@ def main() -> None:
     def one(key, goal):
         return generate(model, start, goal, cons, key=key, beam_size=args.beams).trajectory
 
+    values = [ast.literal_eval(v) for v in args.values]
     programs = {}
-    for value in (False, True):
+    for value in values:
         setattr(module, args.flag, value)
         jax.clear_caches()  # trace again: the inner jitted functions read the switch when traced
         programs[value] = jax.jit(one).lower(key, goal).compile()
-    a, b = (np.asarray(programs[v](key, goal)) for v in (False, True))
+    a, b = (np.asarray(programs[v](key, goal)) for v in values)
     print(f"largest |A - B| over the trajectory: {np.abs(a - b).max():.3g}")
-    times = {False: [], True: []}
+    times = {value: [] for value in values}
     for i in range(args.calls):
-        for value in (False, True) if i % 2 else (True, False):
+        for value in values if i % 2 else values[::-1]:
             started = time.perf_counter()
             jax.block_until_ready(programs[value](key, goal))
             times[value].append(1e3 * (time.perf_counter() - started))
-    for value in (False, True):
+    for value in values:
         t = np.array(times[value])
         print(f"{args.flag}={value}: median {np.median(t):.2f} ms, min {t.min():.2f}, p10 {np.quantile(t, 0.1):.2f} "
               f"({jax.devices()[0]}, width {args.width}, beam {args.beams})")  # fmt: skip

@@ -129,3 +129,26 @@ def test_the_compiled_library_is_cached_by_source(monkeypatch, tmp_path):
     copy.write_text(cpu_kernel.SOURCE.read_text() + "\n// changed\n")
     monkeypatch.setattr(cpu_kernel, "SOURCE", copy)
     assert cpu_kernel.library_path(compiler) != path
+
+
+def test_beams_split_over_threads_equal_one_thread(monkeypatch):
+    """25 beams split over 3 threads (and 2 vmapped problems split into 3 beam ranges each) give
+    the same bits as the calling thread alone: every beam's arithmetic is its own."""
+    beams, horizon = 25, 8
+    decoder, cache, tokens, parents = beam_decoding_problem(tiny_config(3), horizon, beams, seed=1)
+    monkeypatch.setattr(cache_module, "CPU_KERNEL", True)
+    tiled = tile_beams(cache, beams, decoder)
+    batched = jax.tree.map(lambda a: jnp.stack([a, a]), tiled)
+    runs = {}
+    for threads in (1, 3):
+        monkeypatch.setattr(cpu_kernel, "THREADS", threads)
+        single, vmapped = jax.jit(decode_beams), jax.jit(jax.vmap(decode_beams, in_axes=(None, 0, 0, None)))
+        state, states, outputs = tiled, batched, []
+        for j in range(horizon - 2):
+            state, mean, std = single(decoder, state, tokens[j], parents[j])
+            moved = jnp.stack([tokens[j], tokens[j][::-1]])
+            states, means, stds = vmapped(decoder, states, moved, parents[j])
+            outputs += [mean, std, means, stds]
+        runs[threads] = outputs + jax.tree.leaves(state) + jax.tree.leaves(states)
+    for one, three in zip(runs[1], runs[3], strict=True):
+        np.testing.assert_array_equal(one, three)

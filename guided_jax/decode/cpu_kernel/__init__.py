@@ -27,6 +27,11 @@ import jax.numpy as jnp
 import numpy as np
 
 SOURCE = Path(__file__).with_name("beam_step.cc")
+# How many threads one call splits its beams (vmapped: its problems) over, the calling thread
+# among them: 0, as many as XLA's intra-op thread pool has (beam-25 ``generate`` ~30 % faster on
+# this 2-core CPU: benchmarks/RESULTS.md, session 16); 1, the calling thread alone; n, n (the
+# extra ones queued on that pool). Read when a program is traced.
+THREADS = 0
 TARGET = "guided_jax_beam_step"
 # -fno-trapping-math lets the compiler vectorise min/max and floor (the exp); no reassociation
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-w", "-fno-trapping-math", "-fno-math-errno")
@@ -142,4 +147,5 @@ def beam_step(decoder, weights, token, previous, parent, ancestors, goal, positi
         max_horizon=np.int64(decoder.embed.positions.shape[0]), velocity=np.int64(decoder.velocity_tokens),
         goal_offset=np.int64(decoder.goal_offset_tokens), pre_norm=np.int64(layer.self_attention.pre_norm),
         eps=np.float32(layer.self_attention.norm.eps), std_floor=np.float32(decoder.head.floor),
+        threads=np.int64(THREADS),
     )  # fmt: skip

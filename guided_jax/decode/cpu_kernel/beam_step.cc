@@ -22,9 +22,13 @@
 //   new_kv (L, 2, B, D) f32        this step's keys and values (the caller writes them at p)
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <functional>
+#include <memory>
+#include <thread>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
@@ -76,7 +80,9 @@ GUIDED_JAX_INLINE float gelu(float x) {
 }
 
 // Rows [r, r + R) of y = x @ w + bias, columns [j, j + 16 C): R x C accumulators of 16 lanes that
-// share each load of w (fixed sizes, so that the compiler keeps them in vector registers).
+// share each load of w (fixed sizes, so that the compiler keeps them in vector registers). Each
+// product is an explicit fma: with `a += x * w` a row's result depended by an ulp on the tile
+// size it fell in (measured), i.e. on how the beams were split over threads.
 template <int R, int C>
 inline void dense_tile(const float* __restrict x, int64_t r, int64_t inp, const float* __restrict w,
                        const float* __restrict bias, int64_t out, int64_t j, float* __restrict y) {
@@ -87,7 +93,7 @@ inline void dense_tile(const float* __restrict x, int64_t r, int64_t inp, const 
     const float* wk = w + k * out + j;
     for (int i = 0; i < R; ++i) {
       const float xi = x[(r + i) * inp + k];
-      for (int t = 0; t < C * 16; ++t) acc[i][t] += xi * wk[t];
+      for (int t = 0; t < C * 16; ++t) acc[i][t] = std::fma(xi, wk[t], acc[i][t]);
     }
   }
   for (int i = 0; i < R; ++i)
@@ -103,7 +109,7 @@ inline void dense_rows(const float* x, int64_t r, int64_t inp, const float* w, c
   for (; j < out; ++j)  // a last few columns (the head's 2 d outputs)
     for (int i = 0; i < R; ++i) {
       float acc = bias[j];
-      for (int64_t k = 0; k < inp; ++k) acc += x[(r + i) * inp + k] * w[k * out + j];
+      for (int64_t k = 0; k < inp; ++k) acc = std::fma(x[(r + i) * inp + k], w[k * out + j], acc);
       y[(r + i) * out + j] = acc;
     }
 }
@@ -247,16 +253,19 @@ void softmax_rows(float* sc, int64_t n, int64_t H, float* totals) {
 // (position p); cache: the layer's (B, D) key block of position 0, positions `stride` floats
 // apart, the value block B * D after each key block; rows[b * S + t]: the cache row of beam b's
 // position t (its ancestor there). Beam by beam, each reads its own history's rows, scattered
-// over the beams' rows (measured: 2x faster than all beams per position).
+// over the beams' rows (measured: 2x faster than all beams per position). It attends for the
+// `count` beams first .. first + count - 1; b below counts from `first` (own and q are theirs).
 struct Attention {
   int64_t B, H, dh, S, p, stride;
   const float* cache;
   const int32_t* rows;
+  int64_t first, count;
   const float* key(int64_t b, int64_t t, const float* own) const {
-    return t == p ? own + b * 2 * H * dh : cache + t * stride + rows[b * S + t] * H * dh;
+    return t == p ? own + b * 2 * H * dh : cache + t * stride + rows[(first + b) * S + t] * H * dh;
   }
   const float* value(int64_t b, int64_t t, const float* own) const {
-    return t == p ? own + b * 2 * H * dh + H * dh : cache + t * stride + B * H * dh + rows[b * S + t] * H * dh;
+    return t == p ? own + b * 2 * H * dh + H * dh
+                  : cache + t * stride + B * H * dh + rows[(first + b) * S + t] * H * dh;
   }
 };
 
@@ -325,14 +334,14 @@ void attend_beam_avx2(const Attention& a, int64_t b, const float* q, const float
 template <int H, int CH>
 void attend_avx2(const Attention& a, const float* q, const float* own, float* sc, float* mixed) {
   const int64_t D = a.H * a.dh;
-  for (int64_t b = 0; b < a.B; ++b) attend_beam_avx2<H, CH>(a, b, q + b * D, own, sc, mixed + b * D);
+  for (int64_t b = 0; b < a.count; ++b) attend_beam_avx2<H, CH>(a, b, q + b * D, own, sc, mixed + b * D);
 }
 #endif
 
 void scores_any(const Attention& a, const float* q, const float* own, float* sc) {
   const int64_t n = a.p + 1;
   for (int64_t t = 0; t < n; ++t)
-    for (int64_t b = 0; b < a.B; ++b) {
+    for (int64_t b = 0; b < a.count; ++b) {
       const float* k = a.key(b, t, own);
       const float* qb = q + b * a.H * a.dh;
       for (int64_t h = 0; h < a.H; ++h) {
@@ -348,15 +357,15 @@ void attend_any(const Attention& a, const float* q, const float* own, float* sc,
   const int64_t n = a.p + 1, D = a.H * a.dh;
   scores_any(a, q, own, sc);
   float totals[256];  // H <= 256 (checked)
-  for (int64_t b = 0; b < a.B; ++b) {  // each (beam, head) row, then normalised
+  for (int64_t b = 0; b < a.count; ++b) {  // each (beam, head) row, then normalised
     float* rows = sc + b * a.H * n;
     softmax_rows(rows, n, a.H, totals);
     for (int64_t h = 0; h < a.H; ++h)
       for (int64_t t = 0; t < n; ++t) rows[h * n + t] /= totals[h];
   }
-  for (int64_t i = 0; i < a.B * D; ++i) mixed[i] = 0.0f;
+  for (int64_t i = 0; i < a.count * D; ++i) mixed[i] = 0.0f;
   for (int64_t t = 0; t < n; ++t)
-    for (int64_t b = 0; b < a.B; ++b) {
+    for (int64_t b = 0; b < a.count; ++b) {
       const float* v = a.value(b, t, own);
       float* out = mixed + b * D;
       for (int64_t h = 0; h < a.H; ++h) {
@@ -384,66 +393,69 @@ void attend_layer(const Attention& a, const float* q, const float* own, float* s
   attend_any(a, q, own, sc, mixed);
 }
 
-// One problem's step (see the header).
+// One problem's step (see the header) for its beams first .. first + count - 1: each beam's step
+// reads only its own rows of the per-beam inputs and writes only its own rows of the results
+// (the scratch rows count from `first`), so disjoint ranges run on different threads.
 void beam_step(const Dims& m, const Weights& w, const float* token, const float* previous, const int32_t* parent,
                const int32_t* ancestors, const float* goal, int64_t p, int64_t time, const float* context_out,
                const float* context_keys, const float* context_values, const float* cache, float* mean,
-               float* std_out, int32_t* ancestors_out, float* new_kv, Scratch& s) {
+               float* std_out, int32_t* ancestors_out, float* new_kv, int64_t first, int64_t count, Scratch& s) {
   const int64_t B = m.beams, S = m.capacity, d = m.data_dim, D = m.dim, H = m.heads, dh = m.head_dim;
+  const int64_t n = count;  // rows of the scratch buffers: row r is beam first + r
   const float scale = 1.0f / std::sqrt(static_cast<float>(dh));
-  for (int64_t b = 0; b < B; ++b) {
+  for (int64_t b = first; b < first + n; ++b) {
     const int32_t from = parent[b];
     for (int64_t t = 0; t < S; ++t) ancestors_out[b * S + t] = t == p ? static_cast<int32_t>(b) : ancestors[from * S + t];
   }
   // features [token, velocity, goal - token] and the velocity of the constant-velocity residual
-  std::vector<float>& velocity = s.velocity;  // (B, d)
-  for (int64_t b = 0; b < B; ++b) {
-    const float* tok = token + b * d;
-    const float* prev = previous + parent[b] * d;
-    float* f = s.features.data() + b * m.features;
+  std::vector<float>& velocity = s.velocity;  // (n, d)
+  for (int64_t r = 0; r < n; ++r) {
+    const float* tok = token + (first + r) * d;
+    const float* prev = previous + parent[first + r] * d;
+    float* f = s.features.data() + r * m.features;
     int64_t at = 0;
     for (int64_t i = 0; i < d; ++i) f[at++] = tok[i];
-    for (int64_t i = 0; i < d; ++i) velocity[b * d + i] = m.velocity && p >= 2 ? tok[i] - prev[i] : 0.0f;
+    for (int64_t i = 0; i < d; ++i) velocity[r * d + i] = m.velocity && p >= 2 ? tok[i] - prev[i] : 0.0f;
     if (m.velocity)
-      for (int64_t i = 0; i < d; ++i) f[at++] = velocity[b * d + i];
+      for (int64_t i = 0; i < d; ++i) f[at++] = velocity[r * d + i];
     if (m.goal_offset)
       for (int64_t i = 0; i < d; ++i) f[at++] = goal[i] - tok[i];
   }
   float* h = s.h.data();
-  dense(s.features.data(), B, m.features, w.embed_w, w.embed_b, D, h);
+  dense(s.features.data(), n, m.features, w.embed_w, w.embed_b, D, h);
   const float* position = w.positions + time * D;
-  for (int64_t b = 0; b < B; ++b)
-    for (int64_t i = 0; i < D; ++i) h[b * D + i] += position[i];
+  for (int64_t r = 0; r < n; ++r)
+    for (int64_t i = 0; i < D; ++i) h[r * D + i] += position[i];
   const int64_t row_stride = m.layers * 2 * B * D;  // one position of the cache
   float totals[256];
   for (int64_t l = 0; l < m.layers; ++l) {
     const Layer& layer = w.layers[l];
     // causal self-attention: positions 0 .. p-1 from the cache through the ancestor table, p from kv
     const Block& sa = layer.self_attention;
-    const float* x = block_input(m, sa, h, s.x.data(), B);
-    dense(x, B, D, sa.w_in, sa.b_in, D, s.q.data());
-    dense(x, B, D, sa.w_kv, sa.b_kv, 2 * D, s.kv.data());
-    for (int64_t b = 0; b < B; ++b) {
-      std::memcpy(new_kv + ((l * 2 + 0) * B + b) * D, s.kv.data() + b * 2 * D, D * sizeof(float));
-      std::memcpy(new_kv + ((l * 2 + 1) * B + b) * D, s.kv.data() + b * 2 * D + D, D * sizeof(float));
+    const float* x = block_input(m, sa, h, s.x.data(), n);
+    dense(x, n, D, sa.w_in, sa.b_in, D, s.q.data());
+    dense(x, n, D, sa.w_kv, sa.b_kv, 2 * D, s.kv.data());
+    for (int64_t r = 0; r < n; ++r) {
+      std::memcpy(new_kv + ((l * 2 + 0) * B + first + r) * D, s.kv.data() + r * 2 * D, D * sizeof(float));
+      std::memcpy(new_kv + ((l * 2 + 1) * B + first + r) * D, s.kv.data() + r * 2 * D + D, D * sizeof(float));
     }
-    for (int64_t i = 0; i < B * D; ++i) s.q[i] *= scale;
-    const Attention attention{B, H, dh, S, p, row_stride, cache + l * 2 * B * D, ancestors_out};
+    for (int64_t i = 0; i < n * D; ++i) s.q[i] *= scale;
+    const Attention attention{B, H, dh, S, p, row_stride, cache + l * 2 * B * D, ancestors_out, first, n};
     attend_layer(attention, s.q.data(), s.kv.data(), s.scores.data(), s.mixed.data());
-    dense(s.mixed.data(), B, D, sa.w_out, sa.b_out, D, s.out.data());
-    residual(m, sa, h, s.out.data(), B);
+    dense(s.mixed.data(), n, D, sa.w_out, sa.b_out, D, s.out.data());
+    residual(m, sa, h, s.out.data(), n);
     // cross-attention onto z
     const Block& ca = layer.cross_attention;
     if (m.latents == 1) {  // one key: its softmax weight is 1, the output is the same for every query
-      for (int64_t b = 0; b < B; ++b) std::memcpy(s.out.data() + b * D, context_out + l * D, D * sizeof(float));
+      for (int64_t r = 0; r < n; ++r) std::memcpy(s.out.data() + r * D, context_out + l * D, D * sizeof(float));
     } else {
       const int64_t K = m.latents;
       const float* ck = context_keys + l * D * K;  // (H, dh, K)
       const float* cv = context_values + l * D * K;
-      const float* xc = block_input(m, ca, h, s.x.data(), B);
-      dense(xc, B, D, ca.w_in, ca.b_in, D, s.q.data());
-      for (int64_t b = 0; b < B; ++b) {
-        const float* q = s.q.data() + b * D;
+      const float* xc = block_input(m, ca, h, s.x.data(), n);
+      dense(xc, n, D, ca.w_in, ca.b_in, D, s.q.data());
+      for (int64_t r = 0; r < n; ++r) {
+        const float* q = s.q.data() + r * D;
         float* sc = s.scores.data();
         for (int64_t k = 0; k < K; ++k)
           for (int64_t hd = 0; hd < H; ++hd) {
@@ -452,7 +464,7 @@ void beam_step(const Dims& m, const Weights& w, const float* token, const float*
             sc[hd * K + k] = acc * scale;
           }
         softmax_rows(sc, K, H, totals);
-        float* mixed = s.mixed.data() + b * D;
+        float* mixed = s.mixed.data() + r * D;
         for (int64_t hd = 0; hd < H; ++hd)
           for (int64_t i = 0; i < dh; ++i) {
             float acc = 0.0f;
@@ -460,25 +472,26 @@ void beam_step(const Dims& m, const Weights& w, const float* token, const float*
             mixed[hd * dh + i] = acc / totals[hd];
           }
       }
-      dense(s.mixed.data(), B, D, ca.w_out, ca.b_out, D, s.out.data());
+      dense(s.mixed.data(), n, D, ca.w_out, ca.b_out, D, s.out.data());
     }
-    residual(m, ca, h, s.out.data(), B);
+    residual(m, ca, h, s.out.data(), n);
     // MLP
     const Block& mlp = layer.mlp;
-    const float* xm = block_input(m, mlp, h, s.x.data(), B);
-    dense(xm, B, D, mlp.w_in, mlp.b_in, m.hidden, s.hidden.data());
-    for (int64_t i = 0; i < B * m.hidden; ++i) s.hidden[i] = gelu(s.hidden[i]);
-    dense(s.hidden.data(), B, m.hidden, mlp.w_out, mlp.b_out, D, s.out.data());
-    residual(m, mlp, h, s.out.data(), B);
+    const float* xm = block_input(m, mlp, h, s.x.data(), n);
+    dense(xm, n, D, mlp.w_in, mlp.b_in, m.hidden, s.hidden.data());
+    for (int64_t i = 0; i < n * m.hidden; ++i) s.hidden[i] = gelu(s.hidden[i]);
+    dense(s.hidden.data(), n, m.hidden, mlp.w_out, mlp.b_out, D, s.out.data());
+    residual(m, mlp, h, s.out.data(), n);
   }
-  if (m.pre_norm) layer_norm(h, B, D, w.final_scale, w.final_offset, m.eps, h);
-  dense(h, B, D, w.head_w1, w.head_b1, D, s.hidden.data());
-  for (int64_t i = 0; i < B * D; ++i) s.hidden[i] = gelu(s.hidden[i]);
-  dense(s.hidden.data(), B, D, w.head_w2, w.head_b2, 2 * d, s.head.data());
-  for (int64_t b = 0; b < B; ++b)
+  if (m.pre_norm) layer_norm(h, n, D, w.final_scale, w.final_offset, m.eps, h);
+  dense(h, n, D, w.head_w1, w.head_b1, D, s.hidden.data());
+  for (int64_t i = 0; i < n * D; ++i) s.hidden[i] = gelu(s.hidden[i]);
+  dense(s.hidden.data(), n, D, w.head_w2, w.head_b2, 2 * d, s.head.data());
+  for (int64_t r = 0; r < n; ++r)
     for (int64_t i = 0; i < d; ++i) {
-      const float delta = s.head[b * 2 * d + i], raw = s.head[b * 2 * d + d + i];
-      mean[b * d + i] = token[b * d + i] + velocity[b * d + i] + delta;
+      const int64_t b = first + r;
+      const float delta = s.head[r * 2 * d + i], raw = s.head[r * 2 * d + d + i];
+      mean[b * d + i] = token[b * d + i] + velocity[r * d + i] + delta;
       // jax.nn.softplus: log(1 + exp(raw)), stable for either sign
       std_out[b * d + i] = std::max(raw, 0.0f) + std::log1p(std::exp(-std::fabs(raw))) + m.std_floor;
     }
@@ -530,7 +543,8 @@ ffi::Error BeamStepImpl(ffi::AnyBuffer weights, ffi::AnyBuffer token, ffi::AnyBu
                         ffi::Result<ffi::AnyBuffer> mean, ffi::Result<ffi::AnyBuffer> std_out,
                         ffi::Result<ffi::AnyBuffer> ancestors_out, ffi::Result<ffi::AnyBuffer> new_kv, int64_t dim,
                         int64_t heads, int64_t layers, int64_t hidden, int64_t latents, int64_t max_horizon,
-                        int64_t velocity, int64_t goal_offset, int64_t pre_norm, float eps, float std_floor) {
+                        int64_t velocity, int64_t goal_offset, int64_t pre_norm, float eps, float std_floor,
+                        int64_t threads, ffi::ThreadPool pool) {
   Dims m;
   const auto tdims = token.dimensions();
   const auto adims = ancestors.dimensions();
@@ -554,35 +568,73 @@ ffi::Error BeamStepImpl(ffi::AnyBuffer weights, ffi::AnyBuffer token, ffi::AnyBu
                           {parent, 1, B},               {ancestors, 2, B * S},   {goal, 1, d},
                           {step, 1, 2},                 {context_out, 2, L * D}, {context_keys, 4, L * D * K},
                           {context_values, 4, L * D * K}, {cache, 5, S * L * 2 * B * D}};
-  int64_t at[11];
   for (const Input& input : inputs)
     if (!batch.fits(input.buffer.dimensions(), input.core_rank) || product(input.buffer.dimensions(), input.core_rank) != input.core_size)
       return ffi::Error::InvalidArgument("beam_step: an input's shape does not match the beams, dims or batch");
-  thread_local Scratch scratch;
-  scratch.reserve(m);
-  const FlushDenormals flush;
-  Weights w;
+  // the weights of each problem (read once where they are not batched, the usual vmap) and
+  // every problem's position, checked before any work starts
+  std::vector<Weights> problem_weights;
+  std::vector<int64_t> weights_of(batch.count);
   const float* read_from = nullptr;
   for (int64_t n = 0; n < batch.count; ++n) {
-    for (int i = 0; i < 11; ++i) at[i] = batch.offset(inputs[i].buffer.dimensions(), inputs[i].core_size, n);
-    const float* packed = weights.typed_data<float>() + at[0];
-    if (packed != read_from) {  // unbatched weights (the usual vmap): read once per call
-      w = read_weights(m, packed);
+    const float* packed = weights.typed_data<float>() + batch.offset(wdims, wsize, n);
+    if (packed != read_from) {
+      problem_weights.push_back(read_weights(m, packed));
       read_from = packed;
-      if (w.size != wsize) return ffi::Error::InvalidArgument("beam_step: the packed weights do not match the dims");
+      if (problem_weights.back().size != wsize) return ffi::Error::InvalidArgument("beam_step: the packed weights do not match the dims");
     }
-    const int32_t* st = step.typed_data<int32_t>() + at[6];
-    const int64_t p = st[0], time = st[1];
-    if (p < 0 || p >= S || time < 0 || time >= m.max_horizon)
+    weights_of[n] = static_cast<int64_t>(problem_weights.size()) - 1;
+    const int32_t* st = step.typed_data<int32_t>() + batch.offset(step.dimensions(), 2, n);
+    if (st[0] < 0 || st[0] >= S || st[1] < 0 || st[1] >= m.max_horizon)
       return ffi::Error::InvalidArgument("beam_step: position or time index out of range");
-    beam_step(m, w, token.typed_data<float>() + at[1], previous.typed_data<float>() + at[2],
+  }
+  // Work items: whole problems where there are at least as many as threads, else each problem's
+  // beams in `parts` contiguous ranges of at least 4 beams. threads: 0, the pool's size.
+  const int64_t workers = threads > 0 ? threads : std::max<int64_t>(1, pool.num_threads());
+  const int64_t parts = batch.count >= workers ? 1 : std::max<int64_t>(1, std::min(workers, B / 4));
+  const int64_t items = batch.count * parts;
+  const auto run = [&](int64_t item) {
+    const int64_t n = item / parts, part = item % parts;
+    const int64_t first = B * part / parts, last = B * (part + 1) / parts;
+    int64_t at[11];
+    for (int i = 0; i < 11; ++i) at[i] = batch.offset(inputs[i].buffer.dimensions(), inputs[i].core_size, n);
+    const int32_t* st = step.typed_data<int32_t>() + at[6];
+    thread_local Scratch scratch;
+    scratch.reserve(m);
+    const FlushDenormals flush;  // per thread: the pool's threads have their own MXCSR
+    beam_step(m, problem_weights[weights_of[n]], token.typed_data<float>() + at[1], previous.typed_data<float>() + at[2],
               parent.typed_data<int32_t>() + at[3], ancestors.typed_data<int32_t>() + at[4],
-              goal.typed_data<float>() + at[5], p, time, context_out.typed_data<float>() + at[7],
+              goal.typed_data<float>() + at[5], st[0], st[1], context_out.typed_data<float>() + at[7],
               context_keys.typed_data<float>() + at[8], context_values.typed_data<float>() + at[9],
               cache.typed_data<float>() + at[10], mean->typed_data<float>() + n * B * d,
               std_out->typed_data<float>() + n * B * d, ancestors_out->typed_data<int32_t>() + n * B * S,
-              new_kv->typed_data<float>() + n * L * 2 * B * D, scratch);
+              new_kv->typed_data<float>() + n * L * 2 * B * D, first, last - first, scratch);
+  };
+  if (workers == 1 || items == 1) {
+    for (int64_t item = 0; item < items; ++item) run(item);
+    return ffi::Error::Success();
   }
+  // The calling thread takes items too, and waits only for items another thread has taken: a
+  // helper task that starts late (its pool busy) finds none left, touching only the shared
+  // counters, which it co-owns. So the call never waits on a pool thread that has not started.
+  struct Shared {
+    std::atomic<int64_t> next{0}, done{0};
+    std::function<void(int64_t)> run;
+    int64_t items = 0;
+  };
+  auto shared = std::make_shared<Shared>();
+  shared->run = run;
+  shared->items = items;
+  const auto work = [](Shared& sh) {
+    for (int64_t item; (item = sh.next.fetch_add(1)) < sh.items;) {
+      sh.run(item);
+      sh.done.fetch_add(1, std::memory_order_release);
+    }
+  };
+  for (int64_t t = 1; t < std::min(workers, items); ++t) pool.Schedule([shared, work] { work(*shared); });
+  work(*shared);
+  while (shared->done.load(std::memory_order_acquire) < items) std::this_thread::yield();
+  shared->run = nullptr;  // its captures are this frame's; late helpers never call it
   return ffi::Error::Success();
 }
 
@@ -615,4 +667,6 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GuidedJaxBeamStep, BeamStepImpl,
                                   .Attr<int64_t>("goal_offset")
                                   .Attr<int64_t>("pre_norm")
                                   .Attr<float>("eps")
-                                  .Attr<float>("std_floor"));
+                                  .Attr<float>("std_floor")
+                                  .Attr<int64_t>("threads")
+                                  .Ctx<ffi::ThreadPool>());
