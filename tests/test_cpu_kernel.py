@@ -9,9 +9,11 @@ import pytest
 from helpers import beam_decoding_problem
 
 import guided_jax as gj
+from guided_jax.decode import beam as beam_module
 from guided_jax.decode import cache as cache_module
 from guided_jax.decode import cpu_kernel
 from guided_jax.decode.cache import decode_beams, select_beams, tile_beams
+from guided_jax.decode.constraints import SEARCH_MARGIN, Spheres
 from guided_jax.model import init_model, tiny_config
 
 pytestmark = pytest.mark.skipif(not cpu_kernel.available(), reason="no C++ compiler for the CPU kernel")
@@ -62,7 +64,8 @@ def _problem():
 
 @pytest.mark.parametrize("search", ["beam", "cbs"])
 def test_kernel_generates_the_xla_trajectories(search, monkeypatch):
-    """``generate`` with beams through the kernel equals the XLA beam search (float32 rounding)."""
+    """``generate`` with beams through the kernel (and the obstacle penalty through its call)
+    equals the XLA beam search (float32 rounding)."""
     model, start, goal, items = _problem()
     if search == "cbs":
         items.append(gj.ViaPoint(8, 0.5 * (start + goal), 0.01))
@@ -73,8 +76,9 @@ def test_kernel_generates_the_xla_trajectories(search, monkeypatch):
 
     generate = gj.generate
     results = []
-    for on in (False, True):
+    for on in (False, True):  # the decoder step and the obstacle penalty as XLA ops, then as calls
         monkeypatch.setattr(cache_module, "CPU_KERNEL", on)
+        monkeypatch.setattr(beam_module, "CPU_PENALTY", on)
         jax.clear_caches()  # the layout is read when the program is traced
         results.append(run())
     jax.clear_caches()
@@ -152,3 +156,37 @@ def test_beams_split_over_threads_equal_one_thread(monkeypatch):
         runs[threads] = outputs + jax.tree.leaves(state) + jax.tree.leaves(states)
     for one, three in zip(runs[1], runs[3], strict=True):
         np.testing.assert_array_equal(one, three)
+
+
+def _spheres(key, count: int = 4):
+    a, b = jax.random.split(key)
+    return Spheres(center=jax.random.uniform(a, (count, 3)), radius=0.1 + 0.2 * jax.random.uniform(b, (count,)),
+                   active=jnp.arange(count) != 1, weight=jnp.linspace(10.0, 40.0, count))  # fmt: skip
+
+
+def test_kernel_penalty_equals_the_spheres_penalty():
+    """``swept_penalty`` equals ``Spheres.penalty_major`` of the step into each candidate plus the
+    step after it: an inactive sphere, per-sphere weights, steps of length 0, and vmapped over
+    problems with their own spheres."""
+    keys = jax.random.split(jax.random.key(8), 5)
+    last = jax.random.uniform(keys[0], (3, 6, 1))
+    cand = jax.random.uniform(keys[1], (3, 6, 7)).at[:, 0, 0].set(last[:, 0, 0])  # a step of length 0
+    after = jax.random.uniform(keys[2], (3, 6, 7)).at[:, 1].set(cand[:, 1])
+    spheres = _spheres(keys[3])
+    grow = 1 + SEARCH_MARGIN
+
+    def reference(last, cand, after, spheres):
+        return spheres.penalty_major(cand, last) + spheres.penalty_major(after, cand)
+
+    expected = reference(last, cand, after, spheres)
+    assert (expected > 0).sum() > 5 and (expected == 0).sum() > 5  # inside and outside some sphere
+    close = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)  # noqa: E731
+    close(cpu_kernel.swept_penalty(last, cand, after, spheres, grow), expected)
+    scalar = dataclasses.replace(spheres, weight=jnp.float32(25.0))
+    close(cpu_kernel.swept_penalty(last, cand, after, scalar, grow), reference(last, cand, after, scalar))
+    batch = jax.tree.map(lambda *a: jnp.stack(a), spheres, _spheres(keys[4]))
+    points = [jnp.stack([a, a[::-1]]) for a in (last, cand, after)]
+    vmapped = jax.vmap(lambda *a: cpu_kernel.swept_penalty(*a, grow))(*points, batch)
+    close(vmapped, jax.vmap(reference)(*points, batch))
+    shared = jax.vmap(lambda *a: cpu_kernel.swept_penalty(*a, spheres, grow))(*points)  # spheres broadcast
+    close(shared[0], expected)

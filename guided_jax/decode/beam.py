@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool
 
 from guided_jax.decode.cache import decode_beams, init_cache, tile_beams
-from guided_jax.decode.constraints import Constraints
+from guided_jax.decode.constraints import SEARCH_MARGIN, Constraints
 from guided_jax.decode.generate import (
     GenerateResult,
     Guided,
@@ -167,6 +167,22 @@ def _materialised(x, j):
     return jax.lax.dynamic_update_slice(buffer, x, offset)[..., : x.shape[-1]]
 
 
+# The candidates' obstacle penalty as one compiled CPU call (``cpu_kernel.swept_penalty``) rather
+# than XLA's scalar loop (benchmarks/RESULTS.md, session 16). False: off; True: on (an error where
+# the kernel cannot be built); None (the default): on CPUs where it builds. Read when traced.
+CPU_PENALTY: bool | None = None
+
+
+def _cpu_penalty() -> bool:
+    from guided_jax.decode import cpu_kernel
+
+    if CPU_PENALTY is None:
+        return jax.default_backend() == "cpu" and cpu_kernel.available()
+    if CPU_PENALTY and not cpu_kernel.available():
+        raise RuntimeError("CPU_PENALTY is True but the CPU kernel could not be built (see the warning)")
+    return CPU_PENALTY
+
+
 def score_predictive(u, predictive: BeamPredictive, mean, std, x_t, score, j, cons, norm, kinematics, *, goal,
                      horizon):  # fmt: skip
     """:func:`score_draws` from the step's :func:`beam_predictive`.
@@ -193,6 +209,10 @@ def score_predictive(u, predictive: BeamPredictive, mean, std, x_t, score, j, co
         x_last = _dimension_major(x_t)[..., None]  # (d, B, 1)
         ee_t, ee_cand = end_effector(x_last), end_effector(cand)
         after = end_effector(_step_after(cand, x_last, j, goal[:, None, None], horizon))
+        if _cpu_penalty():
+            from guided_jax.decode.cpu_kernel import swept_penalty
+
+            return swept_penalty(ee_t, ee_cand, after, obstacles, 1 + SEARCH_MARGIN)
         return obstacles.penalty_major(ee_cand, ee_t) + obstacles.penalty_major(after, ee_cand)
 
     zeros = jnp.zeros(u.shape[:2], u.dtype)

@@ -33,6 +33,7 @@ SOURCE = Path(__file__).with_name("beam_step.cc")
 # extra ones queued on that pool). Read when a program is traced.
 THREADS = 0
 TARGET = "guided_jax_beam_step"
+PENALTY_TARGET = "guided_jax_swept_penalty"
 # -fno-trapping-math lets the compiler vectorise min/max and floor (the exp); no reassociation
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-w", "-fno-trapping-math", "-fno-math-errno")
 if platform.machine().lower() in ("x86_64", "amd64"):
@@ -93,6 +94,7 @@ def available() -> bool:
     try:
         library = ctypes.cdll.LoadLibrary(str(build(compiler)))
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(library.GuidedJaxBeamStep), platform="cpu")
+        jax.ffi.register_ffi_target(PENALTY_TARGET, jax.ffi.pycapsule(library.GuidedJaxSweptPenalty), platform="cpu")
     except (OSError, RuntimeError, AttributeError) as error:
         warnings.warn(f"the CPU beam-step kernel is unavailable ({error}); beam decoding runs as XLA ops", stacklevel=2)
         return False
@@ -149,3 +151,17 @@ def beam_step(decoder, weights, token, previous, parent, ancestors, goal, positi
         eps=np.float32(layer.self_attention.norm.eps), std_floor=np.float32(decoder.head.floor),
         threads=np.int64(THREADS),
     )  # fmt: skip
+
+
+def swept_penalty(last, cand, after, spheres, grow: float) -> jax.Array:
+    """``spheres.penalty_major(cand, last) + spheres.penalty_major(after, cand)`` with the
+    spheres grown ``grow`` times, as one call: coordinate-major end-effector points ``last``
+    (3, B, 1), ``cand`` and ``after`` (3, B, R) (m); returns (B, R)."""
+    if not available():
+        raise RuntimeError("the CPU beam-step kernel is unavailable (see the warning)")
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    radius = f32(spheres.radius)
+    weight, active = jnp.broadcast_to(f32(spheres.weight), radius.shape), f32(spheres.active)
+    result = jax.ShapeDtypeStruct(cand.shape[1:], jnp.float32)
+    call = jax.ffi.ffi_call(PENALTY_TARGET, result, vmap_method="expand_dims")
+    return call(f32(last), f32(cand), f32(after), f32(spheres.center), radius, weight, active, grow=np.float32(grow))
