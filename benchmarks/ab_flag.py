@@ -24,7 +24,7 @@ import jax
 import numpy as np
 from decode_problem import decode_problem  # benchmarks/ is on sys.path when run as a script
 
-from guided_jax.decode import generate
+from guided_jax.decode import StreamStepper, generate, stream_init
 
 
 def main() -> None:
@@ -36,6 +36,8 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=32, help="embed_dim of the compact config")
     parser.add_argument("--beams", type=int, default=25)
     parser.add_argument("--calls", type=int, default=60, help="calls of each program")
+    parser.add_argument("--stream", action="store_true",
+                        help="time StreamStepper ticks (--calls episodes of each), not generate")  # fmt: skip
     args = parser.parse_args()
     jax.config.update("jax_cpu_enable_async_dispatch", False)
     module = importlib.import_module(args.module)
@@ -44,10 +46,13 @@ def main() -> None:
     model, start, goal, cons = decode_problem(width=args.width)
     key = jax.random.key(2)
 
+    values = [ast.literal_eval(v) for v in args.values]
+    if args.stream:
+        return stream_ab(module, args, values, model, start, goal, cons)
+
     def one(key, goal):
         return generate(model, start, goal, cons, key=key, beam_size=args.beams).trajectory
 
-    values = [ast.literal_eval(v) for v in args.values]
     programs = {}
     for value in values:
         setattr(module, args.flag, value)
@@ -65,6 +70,50 @@ def main() -> None:
         t = np.array(times[value])
         print(f"{args.flag}={value}: median {np.median(t):.2f} ms, min {t.min():.2f}, p10 {np.quantile(t, 0.1):.2f} "
               f"({jax.devices()[0]}, width {args.width}, beam {args.beams})")  # fmt: skip
+
+
+class _Compiled:
+    """A jitted function compiled on its first call and fixed from then on (``jax.clear_caches``
+    would otherwise let it trace again, with the switch's other value)."""
+
+    def __init__(self, jitted):
+        self.jitted, self.compiled = jitted, None
+
+    def __call__(self, *args):
+        if self.compiled is None:
+            self.compiled = self.jitted.lower(*args).compile()
+        return self.compiled(*args)
+
+
+def stream_ab(module, args, values, model, start, goal, cons, horizon: int = 64) -> None:
+    """StreamStepper ticks at ``--beams`` with the switch at each value: whole episodes of
+    horizon - 2 setpoints, a fresh (untimed) ``stream_init`` after each, ticks of A and B interleaved."""
+    fresh = lambda: stream_init(model, start, goal, key=jax.random.key(1), beam_size=args.beams, horizon=horizon)  # noqa: E731
+    steppers, states = {}, {}
+    for value in values:
+        setattr(module, args.flag, value)
+        jax.clear_caches()
+        steppers[value] = StreamStepper(model)
+        steppers[value]._step = _Compiled(steppers[value]._step)
+        states[value] = fresh()
+        jax.block_until_ready(steppers[value](states[value], cons))  # compiled with this value
+    setpoints = {v: [] for v in values}
+    times = {v: [] for v in values}
+    for episode in range(args.calls):
+        states = {v: fresh() for v in values}
+        for _ in range(horizon - 2):
+            for value in values if episode % 2 else values[::-1]:
+                started = time.perf_counter()
+                states[value], setpoint = jax.block_until_ready(steppers[value](states[value], cons))
+                times[value].append(1e6 * (time.perf_counter() - started))
+                if episode == 0:
+                    setpoints[value].append(np.asarray(setpoint))
+    a, b = (np.stack(setpoints[v]) for v in values)
+    print(f"largest |A - B| over the first episode's setpoints: {np.abs(a - b).max():.3g}")
+    for value in values:
+        t = np.array(times[value])
+        print(f"{args.flag}={value}: median {np.median(t):.1f} us, min {t.min():.1f}, p10 {np.quantile(t, 0.1):.1f} "
+              f"per setpoint ({jax.devices()[0]}, width {args.width}, {args.beams} candidates)")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -168,8 +168,9 @@ def _materialised(x, j):
 
 
 # The candidates' obstacle penalty as one compiled CPU call (``cpu_kernel.swept_penalty``) rather
-# than XLA's scalar loop (benchmarks/RESULTS.md, session 16). False: off; True: on (an error where
-# the kernel cannot be built); None (the default): on CPUs where it builds. Read when traced.
+# than XLA's scalar loop: beam-25 ``generate`` 5-12 % faster on this CPU, the streaming step
+# unchanged (benchmarks/RESULTS.md, session 16). False: off; True: on (an error where the kernel
+# cannot be built); None (the default): on CPUs where it builds. Read when a program is traced.
 CPU_PENALTY: bool | None = None
 
 
