@@ -177,11 +177,7 @@ CPU_PENALTY: bool | None = None
 def _cpu_penalty() -> bool:
     from guided_jax.decode import cpu_kernel
 
-    if CPU_PENALTY is None:
-        return jax.default_backend() == "cpu" and cpu_kernel.available()
-    if CPU_PENALTY and not cpu_kernel.available():
-        raise RuntimeError("CPU_PENALTY is True but the CPU kernel could not be built (see the warning)")
-    return CPU_PENALTY
+    return cpu_kernel.switched_on(CPU_PENALTY, "CPU_PENALTY")
 
 
 def score_predictive(u, predictive: BeamPredictive, mean, std, x_t, score, j, cons, norm, kinematics, *, goal,

@@ -81,11 +81,7 @@ CPU_KERNEL: bool | None = None
 def _cpu_kernel() -> bool:
     from guided_jax.decode import cpu_kernel
 
-    if CPU_KERNEL is None:
-        return jax.default_backend() == "cpu" and cpu_kernel.available()
-    if CPU_KERNEL and not cpu_kernel.available():
-        raise RuntimeError("CPU_KERNEL is True but the CPU beam-step kernel could not be built (see the warning)")
-    return CPU_KERNEL
+    return cpu_kernel.switched_on(CPU_KERNEL, "CPU_KERNEL")
 
 
 def _residual(block: ResidualAttention, h, out):

@@ -101,6 +101,16 @@ def available() -> bool:
     return True
 
 
+def switched_on(switch: bool | None, name: str) -> bool:
+    """What a module's kernel switch ``name`` means now: None, on CPUs where the kernel builds;
+    True, on (an error where it cannot be built); False, off."""
+    if switch is None:
+        return jax.default_backend() == "cpu" and available()
+    if switch and not available():
+        raise RuntimeError(f"{name} is True but the CPU kernel could not be built (see the warning)")
+    return bool(switch)
+
+
 def _block_parts(block, *products):
     """A residual block's norm, then each product's weight and bias."""
     return [block.norm.scale, block.norm.offset] + [a for p in products for a in (p.weight, p.bias)]
