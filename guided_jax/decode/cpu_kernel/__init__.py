@@ -1,12 +1,15 @@
-"""The beam-search decoder step as one compiled CPU call (an XLA FFI custom call).
+"""The beam-search decoder step, and the candidates' obstacle penalty, as compiled CPU calls
+(XLA FFI custom calls).
 
 XLA CPU runs a KV-cached beam step of the decoder as ~170 small ops of ~1 µs each (benchmarks/
-RESULTS.md, session 10); ``beam_step.cc`` does the same step in one call. It is compiled on
-first use with the machine's C++ compiler against the installed jaxlib's FFI headers, cached
-in ``$GUIDED_JAX_CACHE`` (default ``~/.cache/guided_jax``) under a name that hashes the source,
-jaxlib version, compiler and CPU flags, and registered with XLA. Where no compiler is found or
-the build fails, :func:`available` is False (with one warning) and decoding stays in XLA ops.
-``GUIDED_JAX_CPU_KERNEL=0`` turns the kernel off.
+RESULTS.md, session 10); ``beam_step.cc`` does the same step in one call (:func:`beam_step`, its
+beams split over XLA's intra-op threads: ``THREADS``) and the swept-step sphere penalty of every
+candidate in another (:func:`swept_penalty`). It is compiled on first use with the machine's
+C++ compiler against the installed jaxlib's FFI headers, cached in ``$GUIDED_JAX_CACHE``
+(default ``~/.cache/guided_jax``) under a name that hashes the source, jaxlib version, compiler
+and CPU flags, and registered with XLA. Where no compiler is found or the build fails,
+:func:`available` is False (with one warning) and decoding stays in XLA ops.
+``GUIDED_JAX_CPU_KERNEL=0`` turns both calls off.
 """
 
 from __future__ import annotations
