@@ -4,6 +4,9 @@ import tempfile
 # Tests run on the CPU with few threads; keep XLA from grabbing every core per worker.
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# The CPU kernel on the calling thread alone: the suite runs two workers on two cores, and the
+# multi-host test's processes must not fall 30 s apart (Gloo's deadline) while one waits for CPU.
+os.environ.setdefault("GUIDED_JAX_KERNEL_THREADS", "1")
 
 
 # Many tests compile the same programs (a training step, its evaluation, a beam search) in fresh

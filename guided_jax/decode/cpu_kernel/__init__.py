@@ -30,11 +30,21 @@ import jax.numpy as jnp
 import numpy as np
 
 SOURCE = Path(__file__).with_name("beam_step.cc")
+
+
 # How many threads one call splits its beams (vmapped: its problems) over, the calling thread
-# among them: 0, as many as XLA's intra-op thread pool has (beam-25 ``generate`` ~30 % faster on
+# among them: 0, as many as XLA's intra-op thread pool has (beam-25 ``generate`` 26-28 % faster on
 # this 2-core CPU: benchmarks/RESULTS.md, session 16); 1, the calling thread alone; n, n (the
-# extra ones queued on that pool). Read when a program is traced.
-THREADS = 0
+# extra ones queued on that pool). Read when a program is traced; its default comes from the
+# environment variable GUIDED_JAX_KERNEL_THREADS (the test suite sets 1: two workers share two cores).
+def _threads_from_environment() -> int:
+    value = os.environ.get("GUIDED_JAX_KERNEL_THREADS", "0").strip()
+    if not value.isdigit():
+        raise ValueError(f"GUIDED_JAX_KERNEL_THREADS must be an integer >= 0 (0: the pool size), got {value!r}")
+    return int(value)
+
+
+THREADS = _threads_from_environment()
 TARGET = "guided_jax_beam_step"
 PENALTY_TARGET = "guided_jax_swept_penalty"
 # -fno-trapping-math lets the compiler vectorise min/max and floor (the exp); no reassociation
