@@ -195,12 +195,11 @@ def test_two_hosts_equal_one_device(one_host, tmp_path):
         s.bind(("localhost", 0))
         port = s.getsockname()[1]
     logs = [tmp_path / f"worker{i}.log" for i in range(2)]
-    processes = [
-        _spawn(["multi_host", str(tmp_path), str(one_host / "one.npz")],
-               _env(2, JAX_COORDINATOR_ADDRESS=f"localhost:{port}", JAX_NUM_PROCESSES="2", JAX_PROCESS_ID=str(i)),
-               logs[i])
-        for i in range(2)
-    ]  # fmt: skip
+    envs = [_env(2, JAX_COORDINATOR_ADDRESS=f"localhost:{port}", JAX_NUM_PROCESSES="2", JAX_PROCESS_ID=str(i))
+            for i in range(2)]  # fmt: skip
+    for env in envs:  # no persistent compilation cache: with a warm one this failed twice (Gloo's 30 s
+        env.pop("JAX_COMPILATION_CACHE_DIR", None)  # deadline, one process far ahead), without it it passed
+    processes = [_spawn(["multi_host", str(tmp_path), str(one_host / "one.npz")], envs[i], logs[i]) for i in range(2)]
     _wait(processes, logs)
     import guided_jax as gj
 
