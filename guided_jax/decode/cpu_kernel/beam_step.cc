@@ -537,6 +537,21 @@ int64_t product(const ffi::AnyBuffer::Dimensions& dims, int64_t core_rank) {
   return n;
 }
 
+// One input of a handler: its buffer, the rank and element count of its core (unbatched) shape.
+struct Input {
+  const ffi::AnyBuffer& buffer;
+  int64_t core_rank, core_size;
+};
+
+// Whether every input has the core size expected and leading axes that fit the batch.
+template <size_t N>
+bool inputs_fit(const Batching& batch, const Input (&inputs)[N]) {
+  for (const Input& input : inputs)
+    if (!batch.fits(input.buffer.dimensions(), input.core_rank) || product(input.buffer.dimensions(), input.core_rank) != input.core_size)
+      return false;
+  return true;
+}
+
 ffi::Error BeamStepImpl(ffi::AnyBuffer weights, ffi::AnyBuffer token, ffi::AnyBuffer previous, ffi::AnyBuffer parent,
                         ffi::AnyBuffer ancestors, ffi::AnyBuffer goal, ffi::AnyBuffer step, ffi::AnyBuffer context_out,
                         ffi::AnyBuffer context_keys, ffi::AnyBuffer context_values, ffi::AnyBuffer cache,
@@ -560,17 +575,12 @@ ffi::Error BeamStepImpl(ffi::AnyBuffer weights, ffi::AnyBuffer token, ffi::AnyBu
   const int64_t B = m.beams, d = m.data_dim, S = m.capacity, D = m.dim, L = m.layers, K = m.latents;
   const auto wdims = weights.dimensions();
   const int64_t wsize = wdims[wdims.size() - 1];
-  struct Input {
-    const ffi::AnyBuffer& buffer;
-    int64_t core_rank, core_size;
-  };
   const Input inputs[] = {{weights, 1, wsize},          {token, 2, B * d},       {previous, 2, B * d},
                           {parent, 1, B},               {ancestors, 2, B * S},   {goal, 1, d},
                           {step, 1, 2},                 {context_out, 2, L * D}, {context_keys, 4, L * D * K},
                           {context_values, 4, L * D * K}, {cache, 5, S * L * 2 * B * D}};
-  for (const Input& input : inputs)
-    if (!batch.fits(input.buffer.dimensions(), input.core_rank) || product(input.buffer.dimensions(), input.core_rank) != input.core_size)
-      return ffi::Error::InvalidArgument("beam_step: an input's shape does not match the beams, dims or batch");
+  if (!inputs_fit(batch, inputs))
+    return ffi::Error::InvalidArgument("beam_step: an input's shape does not match the beams, dims or batch");
   // the weights of each problem (read once where they are not batched, the usual vmap) and
   // every problem's position, checked before any work starts
   std::vector<Weights> problem_weights;
@@ -697,15 +707,10 @@ ffi::Error SweptPenaltyImpl(ffi::AnyBuffer last, ffi::AnyBuffer cand, ffi::AnyBu
   Batching batch;
   const auto pdims = penalty->dimensions();
   for (size_t a = 0; a + 2 < pdims.size(); ++a) batch.shape.push_back(pdims[a]), batch.count *= pdims[a];
-  struct Input {
-    const ffi::AnyBuffer& buffer;
-    int64_t core_rank, core_size;
-  };
   const Input inputs[] = {{last, 3, 3 * B},  {cand, 3, 3 * B * R}, {after, 3, 3 * B * R}, {center, 2, 3 * O},
                           {radius, 1, O},     {weight, 1, O},       {active, 1, O}};
-  for (const Input& input : inputs)
-    if (!batch.fits(input.buffer.dimensions(), input.core_rank) || product(input.buffer.dimensions(), input.core_rank) != input.core_size)
-      return ffi::Error::InvalidArgument("swept_penalty: an input's shape does not match the candidates, spheres or batch");
+  if (!inputs_fit(batch, inputs))
+    return ffi::Error::InvalidArgument("swept_penalty: an input's shape does not match the candidates, spheres or batch");
   for (int64_t n = 0; n < batch.count; ++n) {
     const float* at[7];
     for (int i = 0; i < 7; ++i)
