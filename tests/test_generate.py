@@ -12,7 +12,7 @@ from helpers import untrained_ee_model
 
 import guided_jax as gj
 from guided_jax.decode.constraints import Box, Constraints
-from guided_jax.decode.generate import _generate, _goal_reach, _joint_range, generate
+from guided_jax.decode.generate import _generate, _goal_reach, _goal_reach_lines, _joint_range, generate
 from guided_jax.model import init_model, tiny_config
 
 H = 16
@@ -67,8 +67,13 @@ def test_goal_reach_interval_ends_where_the_extreme_motions_just_reach_the_goal(
                 x = x + u
             np.testing.assert_allclose(x, goal, atol=1e-5)
     unbounded = Box(jnp.full(3, -jnp.inf), jnp.full(3, jnp.inf))
-    low, high = _goal_reach(jnp.zeros(3), jnp.ones(3), 5, unbounded, unbounded, 8)
-    assert np.all(np.isneginf(low)) and np.all(np.isposinf(high))
+    for reach in (_goal_reach, _goal_reach_lines):  # the shortcut without bounds gives what the lines give
+        low, high = reach(jnp.zeros(3), jnp.ones(3), 5, unbounded, unbounded, 8)
+        assert np.all(np.isneginf(low)) and np.all(np.isposinf(high))
+    one_side = Box(jnp.array([-jnp.inf, -jnp.inf, -0.1]), jnp.full(3, jnp.inf))  # one finite bound: the lines
+    for remaining in (1, 4):
+        args = (jnp.zeros(3), jnp.ones(3), remaining, one_side, unbounded, 8)
+        np.testing.assert_array_equal(_goal_reach(*args), _goal_reach_lines(*args))
 
 
 def test_an_acceleration_bound_alone_still_reaches_a_far_goal(model):

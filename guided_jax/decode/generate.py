@@ -91,7 +91,17 @@ class Guided(NamedTuple):
 
 def _goal_reach(x_t, goal, remaining, velocity: Box, acceleration: Box, horizon: int) -> tuple[Array, Array]:
     """The interval of x_j (d,) from which ``goal`` stays reachable ``remaining`` (r) steps later
-    under the velocity and acceleration bounds (any final velocity).
+    under the velocity and acceleration bounds (any final velocity): :func:`_goal_reach_lines`,
+    skipped (one ``lax.cond``) when every bound is infinite and the interval is (-inf, inf)
+    (beam-25 ``generate`` with obstacles and no bounds ~9 % faster on CPU: benchmarks/RESULTS.md)."""
+    ends = jnp.stack([velocity.lower, velocity.upper, acceleration.lower, acceleration.upper])
+    lines = lambda: _goal_reach_lines(x_t, goal, remaining, velocity, acceleration, horizon)  # noqa: E731
+    unbounded = lambda: (jnp.full_like(x_t, -jnp.inf), jnp.full_like(x_t, jnp.inf))  # noqa: E731
+    return jax.lax.cond(jnp.isfinite(ends).any(), lines, unbounded)
+
+
+def _goal_reach_lines(x_t, goal, remaining, velocity: Box, acceleration: Box, horizon: int) -> tuple[Array, Array]:
+    """:func:`_goal_reach` from the lines of every k = 0 .. horizon - 1 (those k <= r count).
 
     From velocity u = x_j - x_t, the farthest end point in +direction takes every later step at
     min(u + l a, v) (a, v: the upper bounds): a concave, increasing function of u, equal to the
