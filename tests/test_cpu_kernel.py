@@ -115,7 +115,7 @@ def test_unavailable_kernel_falls_back_with_a_warning(monkeypatch, tmp_path):
     monkeypatch.undo()
     broken = tmp_path / "beam_step.cc"
     broken.write_text("this is not C++\n")
-    monkeypatch.setattr(cpu_kernel, "SOURCE", broken)
+    monkeypatch.setattr(cpu_kernel, "SOURCES", (broken,))
     monkeypatch.setenv("GUIDED_JAX_CACHE", str(tmp_path / "cache"))
     with pytest.warns(UserWarning, match="unavailable"):
         assert not cpu_kernel.available.__wrapped__()
@@ -129,10 +129,10 @@ def test_the_compiled_library_is_cached_by_source(monkeypatch, tmp_path):
     path = cpu_kernel.build(compiler)
     assert path.parent == tmp_path / "kernels" and path.exists()
     assert cpu_kernel.build(compiler) == path  # cached: no second build
-    copy = tmp_path / "beam_step.cc"
-    copy.write_text(cpu_kernel.SOURCE.read_text() + "\n// changed\n")
-    monkeypatch.setattr(cpu_kernel, "SOURCE", copy)
-    assert cpu_kernel.library_path(compiler) != path
+    header = tmp_path / "ffi_common.h"
+    header.write_text(cpu_kernel.HEADERS[0].read_text() + "\n// changed\n")
+    monkeypatch.setattr(cpu_kernel, "HEADERS", (header,))
+    assert cpu_kernel.library_path(compiler) != path  # a changed header: another library
 
 
 def test_beams_split_over_threads_equal_one_thread(monkeypatch):

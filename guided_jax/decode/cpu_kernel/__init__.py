@@ -3,11 +3,12 @@
 
 XLA CPU runs a KV-cached beam step of the decoder as ~170 small ops of ~1 µs each (benchmarks/
 RESULTS.md, session 10); ``beam_step.cc`` does the same step in one call (:func:`beam_step`, its
-beams split over XLA's intra-op threads: ``THREADS``) and the swept-step sphere penalty of every
-candidate in another (:func:`swept_penalty`). It is compiled on first use with the machine's
-C++ compiler against the installed jaxlib's FFI headers, cached in ``$GUIDED_JAX_CACHE``
-(default ``~/.cache/guided_jax``) under a name that hashes the source, jaxlib version, compiler
-and CPU flags, and registered with XLA. Where no compiler is found or the build fails,
+beams split over XLA's intra-op threads: ``THREADS``) and ``swept_penalty.cc`` the swept-step
+sphere penalty of every candidate in another (:func:`swept_penalty`; both include
+``ffi_common.h``). The library is compiled on first use with the machine's C++ compiler against
+the installed jaxlib's FFI headers, cached in ``$GUIDED_JAX_CACHE`` (default
+``~/.cache/guided_jax``) under a name that hashes the sources, jaxlib version, compiler and CPU
+flags, and registered with XLA. Where no compiler is found or the build fails,
 :func:`available` is False (with one warning) and decoding stays in XLA ops.
 ``GUIDED_JAX_CPU_KERNEL=0`` turns both calls off.
 """
@@ -29,7 +30,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-SOURCE = Path(__file__).with_name("beam_step.cc")
+SOURCES = (Path(__file__).with_name("beam_step.cc"), Path(__file__).with_name("swept_penalty.cc"))
+HEADERS = (Path(__file__).with_name("ffi_common.h"),)
 
 
 # How many threads one call splits its beams (vmapped: its problems) over, the calling thread
@@ -68,11 +70,12 @@ def _cpu_flags() -> str:
 
 
 def library_path(compiler: str) -> Path:
-    """Where the compiled kernel for this source, jaxlib, compiler and CPU is cached."""
+    """Where the compiled kernel for these sources, jaxlib, compiler and CPU is cached."""
     import jaxlib
 
     digest = hashlib.sha256()
-    for part in (SOURCE.read_bytes(), jaxlib.__version__.encode(), compiler.encode(), " ".join(FLAGS).encode(),
+    sources = [p.read_bytes() for p in SOURCES + HEADERS]
+    for part in (*sources, jaxlib.__version__.encode(), compiler.encode(), " ".join(FLAGS).encode(),
                  _cpu_flags().encode(), platform.machine().encode()):  # fmt: skip
         digest.update(part)
     root = Path(os.environ.get("GUIDED_JAX_CACHE", Path.home() / ".cache" / "guided_jax"))
@@ -80,17 +83,18 @@ def library_path(compiler: str) -> Path:
 
 
 def build(compiler: str) -> Path:
-    """Compile ``beam_step.cc`` into the cache (atomically: concurrent builds race harmlessly)."""
+    """Compile ``SOURCES`` into the cache (atomically: concurrent builds race harmlessly)."""
     path = library_path(compiler)
     if path.exists():
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
         out = Path(tmp) / path.name
-        command = [compiler, *FLAGS, f"-I{jax.ffi.include_dir()}", str(SOURCE), "-o", str(out)]
+        command = [compiler, *FLAGS, f"-I{jax.ffi.include_dir()}", *map(str, SOURCES), "-o", str(out)]
         done = subprocess.run(command, capture_output=True, text=True)
         if done.returncode:
-            raise RuntimeError(f"compiling {SOURCE.name} failed ({' '.join(command)}):\n{done.stderr[-2000:]}")
+            names = ", ".join(p.name for p in SOURCES)
+            raise RuntimeError(f"compiling {names} failed ({' '.join(command)}):\n{done.stderr[-2000:]}")
         os.replace(out, path)
     return path
 

@@ -21,57 +21,22 @@
 //   ancestors_out (B, S) s32       the ancestor table after this step (row b at position p)
 //   new_kv (L, 2, B, D) f32        this step's keys and values (the caller writes them at p)
 
-#include <algorithm>
-#include <atomic>
-#include <cmath>
-#include <cstdint>
-#include <cstring>
-#include <functional>
-#include <memory>
-#include <thread>
-#include <vector>
+#include "ffi_common.h"
 
-#include "xla/ffi/api/ffi.h"
-
-#ifdef __SSE__
-#include <xmmintrin.h>
-#endif
 #if defined(__AVX2__) && defined(__FMA__)
 #include <immintrin.h>
 #define GUIDED_JAX_AVX2 1
 #endif
 
-namespace ffi = xla::ffi;
-
 namespace {
 
-#define GUIDED_JAX_INLINE inline __attribute__((always_inline))
+using namespace guided_jax;
 
 struct Dims {
   int64_t beams, capacity, data_dim, features, dim, heads, head_dim, layers, hidden, latents, max_horizon;
   bool velocity, goal_offset, pre_norm;
   float eps, std_floor;
 };
-
-// exp on [-87, 88] by 2^n * P(r), the Cephes single-precision polynomial: branch-free, so the
-// compiler vectorises the loops that call it (relative error ~1e-7).
-GUIDED_JAX_INLINE float fast_exp(float x) {
-  x = std::min(std::max(x, -87.0f), 88.0f);
-  const float n = std::floor(x * 1.44269504088896341f + 0.5f);
-  const float r = x - n * 0.693359375f + n * 2.12194440e-4f;
-  const float r2 = r * r;
-  float y = 1.9875691500e-4f;
-  y = y * r + 1.3981999507e-3f;
-  y = y * r + 8.3334519073e-3f;
-  y = y * r + 4.1665795894e-2f;
-  y = y * r + 1.6666665459e-1f;
-  y = y * r + 5.0000001201e-1f;
-  y = y * r2 + r + 1.0f;
-  const int32_t bits = (static_cast<int32_t>(n) + 127) << 23;
-  float scale;
-  std::memcpy(&scale, &bits, sizeof(scale));
-  return y * scale;
-}
 
 // jax.nn.gelu (approximate=True): 0.5 x (1 + tanh(c (x + 0.044715 x^3))) = x / (1 + exp(-2c (...))).
 GUIDED_JAX_INLINE float gelu(float x) {
@@ -497,61 +462,6 @@ void beam_step(const Dims& m, const Weights& w, const float* token, const float*
     }
 }
 
-// Denormals flushed to zero while in scope, as in XLA's own CPU ops (and ~2x faster here).
-struct FlushDenormals {
-#ifdef __SSE__
-  unsigned int saved = _mm_getcsr();
-  FlushDenormals() { _mm_setcsr(saved | 0x8040); }
-  ~FlushDenormals() { _mm_setcsr(saved); }
-#endif
-};
-
-// Leading (vmapped) axes: jax.vmap with vmap_method="expand_dims" gives every input as many
-// leading axes as the results have, each of the results' size or 1 (broadcast).
-struct Batching {
-  std::vector<int64_t> shape;  // the results' leading axes
-  int64_t count = 1;
-  bool fits(const ffi::AnyBuffer::Dimensions& dims, int64_t core_rank) const {
-    if (static_cast<int64_t>(dims.size()) != static_cast<int64_t>(shape.size()) + core_rank) return false;
-    for (size_t a = 0; a < shape.size(); ++a)
-      if (dims[a] != 1 && dims[a] != shape[a]) return false;
-    return true;
-  }
-  // the offset of batch element n (row-major over `shape`) in an input of core size core_size
-  int64_t offset(const ffi::AnyBuffer::Dimensions& dims, int64_t core_size, int64_t n) const {
-    int64_t at = 0, stride = core_size;
-    for (int64_t a = static_cast<int64_t>(shape.size()) - 1; a >= 0; --a) {
-      const int64_t index = n % shape[a];
-      n /= shape[a];
-      if (dims[a] != 1) at += index * stride;
-      stride *= dims[a];
-    }
-    return at;
-  }
-};
-
-// The number of elements of dims' last `core_rank` axes.
-int64_t product(const ffi::AnyBuffer::Dimensions& dims, int64_t core_rank) {
-  int64_t n = 1;
-  for (size_t a = dims.size() - core_rank; a < dims.size(); ++a) n *= dims[a];
-  return n;
-}
-
-// One input of a handler: its buffer, the rank and element count of its core (unbatched) shape.
-struct Input {
-  const ffi::AnyBuffer& buffer;
-  int64_t core_rank, core_size;
-};
-
-// Whether every input has the core size expected and leading axes that fit the batch.
-template <size_t N>
-bool inputs_fit(const Batching& batch, const Input (&inputs)[N]) {
-  for (const Input& input : inputs)
-    if (!batch.fits(input.buffer.dimensions(), input.core_rank) || product(input.buffer.dimensions(), input.core_rank) != input.core_size)
-      return false;
-  return true;
-}
-
 ffi::Error BeamStepImpl(ffi::AnyBuffer weights, ffi::AnyBuffer token, ffi::AnyBuffer previous, ffi::AnyBuffer parent,
                         ffi::AnyBuffer ancestors, ffi::AnyBuffer goal, ffi::AnyBuffer step, ffi::AnyBuffer context_out,
                         ffi::AnyBuffer context_keys, ffi::AnyBuffer context_values, ffi::AnyBuffer cache,
@@ -575,12 +485,13 @@ ffi::Error BeamStepImpl(ffi::AnyBuffer weights, ffi::AnyBuffer token, ffi::AnyBu
   const int64_t B = m.beams, d = m.data_dim, S = m.capacity, D = m.dim, L = m.layers, K = m.latents;
   const auto wdims = weights.dimensions();
   const int64_t wsize = wdims[wdims.size() - 1];
-  const Input inputs[] = {{weights, 1, wsize},          {token, 2, B * d},       {previous, 2, B * d},
-                          {parent, 1, B},               {ancestors, 2, B * S},   {goal, 1, d},
-                          {step, 1, 2},                 {context_out, 2, L * D}, {context_keys, 4, L * D * K},
+  const auto s32 = ffi::DataType::S32;
+  const Input inputs[] = {{weights, 1, wsize},          {token, 2, B * d},          {previous, 2, B * d},
+                          {parent, 1, B, s32},          {ancestors, 2, B * S, s32}, {goal, 1, d},
+                          {step, 1, 2, s32},            {context_out, 2, L * D},    {context_keys, 4, L * D * K},
                           {context_values, 4, L * D * K}, {cache, 5, S * L * 2 * B * D}};
   if (!inputs_fit(batch, inputs))
-    return ffi::Error::InvalidArgument("beam_step: an input's shape does not match the beams, dims or batch");
+    return ffi::Error::InvalidArgument("beam_step: an input's type or shape does not match the beams, dims or batch");
   // the weights of each problem (read once where they are not batched, the usual vmap) and
   // every problem's position, checked before any work starts
   std::vector<Weights> problem_weights;
@@ -607,7 +518,7 @@ ffi::Error BeamStepImpl(ffi::AnyBuffer weights, ffi::AnyBuffer token, ffi::AnyBu
     const int64_t n = item / parts, part = item % parts;
     const int64_t first = B * part / parts, last = B * (part + 1) / parts;
     int64_t at[11];
-    for (int i = 0; i < 11; ++i) at[i] = batch.offset(inputs[i].buffer.dimensions(), inputs[i].core_size, n);
+    batch_offsets(batch, inputs, n, at);
     const int32_t* st = step.typed_data<int32_t>() + at[6];
     thread_local Scratch scratch;
     scratch.reserve(m);
@@ -620,103 +531,7 @@ ffi::Error BeamStepImpl(ffi::AnyBuffer weights, ffi::AnyBuffer token, ffi::AnyBu
               std_out->typed_data<float>() + n * B * d, ancestors_out->typed_data<int32_t>() + n * B * S,
               new_kv->typed_data<float>() + n * L * 2 * B * D, first, last - first, scratch);
   };
-  if (workers == 1 || items == 1) {
-    for (int64_t item = 0; item < items; ++item) run(item);
-    return ffi::Error::Success();
-  }
-  // The calling thread takes items too, and waits only for items another thread has taken: a
-  // helper task that starts late (its pool busy) finds none left, touching only the shared
-  // counters, which it co-owns. So the call never waits on a pool thread that has not started.
-  struct Shared {
-    std::atomic<int64_t> next{0}, done{0};
-    std::function<void(int64_t)> run;
-    int64_t items = 0;
-  };
-  auto shared = std::make_shared<Shared>();
-  shared->run = run;
-  shared->items = items;
-  const auto work = [](Shared& sh) {
-    for (int64_t item; (item = sh.next.fetch_add(1)) < sh.items;) {
-      sh.run(item);
-      sh.done.fetch_add(1, std::memory_order_release);
-    }
-  };
-  for (int64_t t = 1; t < std::min(workers, items); ++t) pool.Schedule([shared, work] { work(*shared); });
-  work(*shared);
-  while (shared->done.load(std::memory_order_acquire) < items) std::this_thread::yield();
-  shared->run = nullptr;  // its captures are this frame's; late helpers never call it
-  return ffi::Error::Success();
-}
-
-// The obstacle penalty of beam search's candidates (guided_jax/decode/beam.py, `score_predictive`):
-// for each of B beams' R candidates, Spheres.penalty of the swept step last -> cand plus that of
-// the step after it, cand -> after, each sum_o active_o w_o max((grow r_o)^2 - d_o^2, 0) with
-// d_o the distance from centre o to the segment. XLA CPU ran it as one scalar loop of ~90 us per
-// beam-25 step here (3 spheres); this loop runs along the candidates.
-//   last (3, B, 1), cand (3, B, R), after (3, B, R) f32: coordinate-major end-effector points (m)
-//   center (O, 3), radius (O,), weight (O,), active (O,) f32 (active: 0 or 1)
-// Result: penalty (B, R) f32.
-GUIDED_JAX_INLINE float swept_depth(float ax, float ay, float az, float bx, float by, float bz, float cx, float cy,
-                                    float cz, float reach) {
-  const float abx = bx - ax, aby = by - ay, abz = bz - az;
-  const float acx = cx - ax, acy = cy - ay, acz = cz - az;
-  const float along = acx * abx + acy * aby + acz * abz, length = abx * abx + aby * aby + abz * abz;
-  const float t = std::min(std::max(along / std::max(length, 1e-12f), 0.0f), 1.0f);
-  const float dx = ax + t * abx - cx, dy = ay + t * aby - cy, dz = az + t * abz - cz;
-  return reach - (dx * dx + dy * dy + dz * dz);
-}
-
-// One beam's R candidates against one sphere (restrict: so that the compiler vectorises along r).
-void swept_row(const float* __restrict x, const float* __restrict y, const float* __restrict z,
-               const float* __restrict qx, const float* __restrict qy, const float* __restrict qz, const float* a,
-               const float* c, float reach, float w, int64_t R, float* __restrict into, float* __restrict onward) {
-  const float ax = a[0], ay = a[1], az = a[2], cx = c[0], cy = c[1], cz = c[2];
-  for (int64_t r = 0; r < R; ++r) {
-    into[r] += w * std::max(swept_depth(ax, ay, az, x[r], y[r], z[r], cx, cy, cz, reach), 0.0f);
-    onward[r] += w * std::max(swept_depth(x[r], y[r], z[r], qx[r], qy[r], qz[r], cx, cy, cz, reach), 0.0f);
-  }
-}
-
-void swept_penalty(const float* last, const float* cand, const float* after, const float* center,
-                   const float* radius, const float* weight, const float* active, int64_t B, int64_t R, int64_t O,
-                   float grow, float* out) {
-  const int64_t N = B * R;
-  thread_local std::vector<float> onward_sum;  // the two penalties summed over spheres apart, as beam.py does
-  onward_sum.assign(N, 0.0f);
-  for (int64_t i = 0; i < N; ++i) out[i] = 0.0f;
-  for (int64_t o = 0; o < O; ++o) {
-    if (active[o] == 0.0f) continue;
-    const float reach = (radius[o] * grow) * (radius[o] * grow);
-    for (int64_t b = 0; b < B; ++b) {
-      const float a[3] = {last[b], last[B + b], last[2 * B + b]};
-      const float* p = cand + b * R;
-      const float* q = after + b * R;
-      swept_row(p, p + N, p + 2 * N, q, q + N, q + 2 * N, a, center + 3 * o, reach, weight[o], R, out + b * R,
-                onward_sum.data() + b * R);
-    }
-  }
-  for (int64_t i = 0; i < N; ++i) out[i] += onward_sum[i];
-}
-
-ffi::Error SweptPenaltyImpl(ffi::AnyBuffer last, ffi::AnyBuffer cand, ffi::AnyBuffer after, ffi::AnyBuffer center,
-                            ffi::AnyBuffer radius, ffi::AnyBuffer weight, ffi::AnyBuffer active,
-                            ffi::Result<ffi::AnyBuffer> penalty, float grow) {
-  const auto cdims = cand.dimensions(), odims = radius.dimensions();
-  if (cdims.size() < 3 || odims.size() < 1) return ffi::Error::InvalidArgument("swept_penalty: cand (3, B, R) and radius (O,) expected");
-  const int64_t B = cdims[cdims.size() - 2], R = cdims[cdims.size() - 1], O = odims[odims.size() - 1];
-  Batching batch;
-  const auto pdims = penalty->dimensions();
-  for (size_t a = 0; a + 2 < pdims.size(); ++a) batch.shape.push_back(pdims[a]), batch.count *= pdims[a];
-  const Input inputs[] = {{last, 3, 3 * B},  {cand, 3, 3 * B * R}, {after, 3, 3 * B * R}, {center, 2, 3 * O},
-                          {radius, 1, O},     {weight, 1, O},       {active, 1, O}};
-  if (!inputs_fit(batch, inputs))
-    return ffi::Error::InvalidArgument("swept_penalty: an input's shape does not match the candidates, spheres or batch");
-  for (int64_t n = 0; n < batch.count; ++n) {
-    const float* at[7];
-    for (int i = 0; i < 7; ++i)
-      at[i] = inputs[i].buffer.typed_data<float>() + batch.offset(inputs[i].buffer.dimensions(), inputs[i].core_size, n);
-    swept_penalty(at[0], at[1], at[2], at[3], at[4], at[5], at[6], B, R, O, grow, penalty->typed_data<float>() + n * B * R);
-  }
+  parallel_for(items, workers, pool, run);
   return ffi::Error::Success();
 }
 
@@ -752,15 +567,3 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GuidedJaxBeamStep, BeamStepImpl,
                                   .Attr<float>("std_floor")
                                   .Attr<int64_t>("threads")
                                   .Ctx<ffi::ThreadPool>());
-
-XLA_FFI_DEFINE_HANDLER_SYMBOL(GuidedJaxSweptPenalty, SweptPenaltyImpl,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::AnyBuffer>()  // last
-                                  .Arg<ffi::AnyBuffer>()  // cand
-                                  .Arg<ffi::AnyBuffer>()  // after
-                                  .Arg<ffi::AnyBuffer>()  // center
-                                  .Arg<ffi::AnyBuffer>()  // radius
-                                  .Arg<ffi::AnyBuffer>()  // weight
-                                  .Arg<ffi::AnyBuffer>()  // active
-                                  .Ret<ffi::AnyBuffer>()  // penalty
-                                  .Attr<float>("grow"));
