@@ -42,10 +42,19 @@ def test_mjx_equals_mujoco_c_within_float32_tolerance(panda):
     model = simulation_model(panda, SHORT)
     with MujocoSimulator(model, SHORT, threads=2) as c_sim:
         q_c, v_c = c_sim.simulate(params)
-    q_mjx, v_mjx = MjxSimulator(model, SHORT).simulate(params)
+    simulator = MjxSimulator(model, SHORT)
+    q_mjx, v_mjx = simulator.simulate(params)
     assert np.abs(q_c[:, -1] - q_c[:, 0]).max() > 0.1  # the arm really moved
     np.testing.assert_allclose(q_mjx, q_c, atol=2e-5)
     np.testing.assert_allclose(v_mjx, v_c, rtol=1e-4, atol=1e-4)
+    # a second simulator of the same model shares the compiled program; another model does not
+    again = MjxSimulator(simulation_model(panda, SHORT), SHORT)
+    assert again._run is simulator._run
+    np.testing.assert_array_equal(again.simulate(params)[0], q_mjx)
+    heavier = simulation_model(panda, SHORT)
+    heavier.body_mass[1] += 0.5
+    assert MjxSimulator(heavier, SHORT)._run is not simulator._run
+    assert MjxSimulator(model, dataclasses.replace(SHORT, substeps=SHORT.substeps + 1))._run is not simulator._run
 
 
 def test_dataset_shapes_padding_and_end_effector(panda):

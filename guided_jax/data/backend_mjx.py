@@ -4,6 +4,7 @@ and over the physics substeps between samples (float32 on the default JAX device
 from __future__ import annotations
 
 import functools
+import hashlib
 import logging
 
 import jax
@@ -36,22 +37,14 @@ class MjxSimulator:
     With ``mesh`` (``guided_jax.distributed``), each call's episodes are split over the mesh's
     devices (and hosts); the batch is rounded up to a multiple of the device count, the padding
     episodes discarded. An episode's result does not depend on which device simulates it.
+    Simulators of the same model, config, batch and mesh share one compiled program
+    (``_program``): a dataset resumed in the same process does not compile again.
     """
 
     def __init__(self, model: mujoco.MjModel, config: EpisodeConfig, *, batch: int = BATCH, mesh: Mesh | None = None):
-        self.mjx = _import_mjx()
         self.config, self.mesh = config, mesh
-        # put_model's default device is jax.devices()[0]: in a multi-host run, another host's
-        self.mx = self.mjx.put_model(model, device=None if mesh is None else jax.local_devices()[0])
-        self.batch = batch
-        if mesh is None:
-            self._run = jax.jit(jax.vmap(functools.partial(_episode, self.mjx, self.mx, config)))
-        else:  # episodes split along the mesh's 'data' axis, the model copied to every device
-            self.batch = -(-batch // mesh_size(mesh)) * mesh_size(mesh)  # padding episodes are discarded
-            self.mx, split = replicate(self.mx, mesh), data_sharding(mesh)
-            # the model closed over, as above (as a jit argument it ran 2.5x slower on the CPU)
-            episodes = jax.vmap(functools.partial(_episode, self.mjx, self.mx, config))
-            self._run = jax.jit(episodes, in_shardings=(split,) * 4, out_shardings=split)
+        self.batch = batch if mesh is None else -(-batch // mesh_size(mesh)) * mesh_size(mesh)  # padding discarded
+        self._run = _program(model, config, self.batch, mesh)
 
     def __enter__(self) -> "MjxSimulator":
         return self
@@ -79,6 +72,38 @@ class MjxSimulator:
             qpos.append(gather(q)[: hi - lo])
             qvel_max.append(gather(v)[: hi - lo])
         return np.concatenate(qpos).astype(np.float64), np.concatenate(qvel_max).astype(np.float64)
+
+
+_PROGRAMS: dict[tuple, object] = {}  # (model digest, config, batch, mesh) -> jitted episodes, the latest few
+_KEEP_PROGRAMS = 4
+
+
+def _model_digest(model: mujoco.MjModel) -> str:
+    """SHA-256 of the whole compiled model (``mj_saveModel``): what the program closes over."""
+    buffer = np.empty(mujoco.mj_sizeModel(model), np.uint8)
+    mujoco.mj_saveModel(model, None, buffer)
+    return hashlib.sha256(buffer.tobytes()).hexdigest()
+
+
+def _program(model: mujoco.MjModel, config: EpisodeConfig, batch: int, mesh: Mesh | None):
+    """The jitted ``vmap`` of ``_episode`` over ``batch`` episodes of ``model`` (split over ``mesh``),
+    one per model, config, batch and mesh: made once, so XLA compiles it once per process."""
+    key = (_model_digest(model), config, batch, mesh)
+    if key not in _PROGRAMS:
+        mjx = _import_mjx()
+        # put_model's default device is jax.devices()[0]: in a multi-host run, another host's
+        mx = mjx.put_model(model, device=None if mesh is None else jax.local_devices()[0])
+        # the model closed over (as a jit argument it ran 2.5x slower on the CPU)
+        if mesh is None:
+            run = jax.jit(jax.vmap(functools.partial(_episode, mjx, mx, config)))
+        else:  # episodes split along the mesh's 'data' axis, the model copied to every device
+            mx, split = replicate(mx, mesh), data_sharding(mesh)
+            episodes = jax.vmap(functools.partial(_episode, mjx, mx, config))
+            run = jax.jit(episodes, in_shardings=(split,) * 4, out_shardings=split)
+        while len(_PROGRAMS) >= _KEEP_PROGRAMS:
+            _PROGRAMS.pop(next(iter(_PROGRAMS)))  # the oldest
+        _PROGRAMS[key] = run
+    return _PROGRAMS[key]
 
 
 def _episode(mjx, mx, config: EpisodeConfig, start, goal, via, via_steps):
