@@ -42,7 +42,7 @@ class MjxSimulator:
     """
 
     def __init__(self, model: mujoco.MjModel, config: EpisodeConfig, *, batch: int = BATCH, mesh: Mesh | None = None):
-        self.config, self.mesh = config, mesh
+        self.mesh = mesh
         self.batch = batch if mesh is None else -(-batch // mesh_size(mesh)) * mesh_size(mesh)  # padding discarded
         self._run = _program(model, config, self.batch, mesh)
 

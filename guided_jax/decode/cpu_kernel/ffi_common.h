@@ -24,26 +24,6 @@ namespace ffi = xla::ffi;
 
 namespace guided_jax {
 
-// exp on [-87, 88] by 2^n * P(r), the Cephes single-precision polynomial: branch-free, so the
-// compiler vectorises the loops that call it (relative error ~1e-7).
-GUIDED_JAX_INLINE float fast_exp(float x) {
-  x = std::min(std::max(x, -87.0f), 88.0f);
-  const float n = std::floor(x * 1.44269504088896341f + 0.5f);
-  const float r = x - n * 0.693359375f + n * 2.12194440e-4f;
-  const float r2 = r * r;
-  float y = 1.9875691500e-4f;
-  y = y * r + 1.3981999507e-3f;
-  y = y * r + 8.3334519073e-3f;
-  y = y * r + 4.1665795894e-2f;
-  y = y * r + 1.6666665459e-1f;
-  y = y * r + 5.0000001201e-1f;
-  y = y * r2 + r + 1.0f;
-  const int32_t bits = (static_cast<int32_t>(n) + 127) << 23;
-  float scale;
-  std::memcpy(&scale, &bits, sizeof(scale));
-  return y * scale;
-}
-
 // Denormals flushed to zero while in scope, as in XLA's own CPU ops (and ~2x faster here).
 struct FlushDenormals {
 #ifdef __SSE__
