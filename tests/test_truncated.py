@@ -121,6 +121,70 @@ def test_sampling_stays_differentiable_also_under_vmap():
     np.testing.assert_allclose(jax.vmap(jax.grad(sample))(means), [jax.grad(sample)(m) for m in means], rtol=1e-6)
 
 
+def test_open_intervals_draw_ndtri_directly_and_agree_with_the_log_space_path():
+    """Where every interval is open the quantile is ndtri(u) itself; one bounded interval in
+    the array sends all of it through the log-space path, which agrees to float32 rounding."""
+    from jax.scipy.special import ndtri
+
+    from guided_jax.decode.truncated import _log_p, _quantile, truncated_from_uniform
+
+    u = jnp.asarray(np.concatenate([np.geomspace(1e-7, 0.5, 200), 1.0 - np.geomspace(0.5, 6e-8, 200)]), jnp.float32)
+    open_ = jax.jit(truncated_from_uniform)(u, jnp.full_like(u, -INF), jnp.full_like(u, INF))
+    np.testing.assert_array_equal(open_, jax.jit(ndtri)(u))
+    log_space = jax.jit(lambda u: _quantile(_log_p(u, -INF, 0.0)))(u)
+    np.testing.assert_allclose(open_, log_space, rtol=2e-6, atol=2e-6)
+    lower, upper = jnp.full_like(u, -INF).at[0].set(-10.0), jnp.full_like(u, INF)  # one bound far in a tail
+    mixed = jax.jit(truncated_from_uniform)(u, lower, upper)
+    np.testing.assert_array_equal(mixed[1:], log_space[1:])
+    assert float(mixed[0]) >= -10.0  # that interval is mirrored onto [-inf, 10]: -ndtri(u), to rounding
+    np.testing.assert_allclose(-mixed[0], open_[0], rtol=2e-6)
+
+
+def test_vmapped_open_interval_shortcut_equals_single_calls():
+    """The shortcut's cond covers the whole batch (a custom batching rule, arguments of any rank
+    and batching aligned): each row equals its single call, exactly where all rows take the same
+    path, to rounding where open and bounded rows share a batch; gradients pass through it."""
+    from guided_jax.decode.truncated import truncated_from_uniform, truncated_normal
+
+    u = jax.random.uniform(jax.random.key(3), (4, 2, 3), minval=1e-7, maxval=1.0)
+    lower = jnp.full((4, 1, 3), -INF).at[2, 0, 1].set(0.5)  # row 2 bounded, the others open
+    upper = jnp.full((3,), INF)
+    single = jnp.stack([jax.jit(truncated_from_uniform)(u[i], lower[i], upper) for i in range(4)])
+    batched = jax.jit(jax.vmap(truncated_from_uniform, in_axes=(0, 0, None)))(u, lower, upper)
+    np.testing.assert_allclose(batched, single, rtol=2e-6, atol=2e-6)
+    open_rows = jnp.array([0, 1, 3])
+    batched_open = jax.vmap(truncated_from_uniform, in_axes=(0, 0, None))(u[open_rows], lower[open_rows], upper)
+    np.testing.assert_array_equal(batched_open, single[open_rows])
+    shared = jnp.stack([truncated_from_uniform(u[i], lower[2], upper) for i in range(4)])  # unbatched bounds
+    np.testing.assert_array_equal(jax.vmap(lambda u: truncated_from_uniform(u, lower[2], upper))(u), shared)
+    assert float(batched[2, 0, 1]) >= 0.5 and float(batched[2, 1, 1]) >= 0.5
+
+    def sample(mean):  # one reparameterised draw without bounds: d sample / d mean = 1
+        return truncated_normal(jax.random.key(1), mean, jnp.ones(2), jnp.full(2, -INF), jnp.full(2, INF)).sum()
+
+    np.testing.assert_allclose(jax.grad(sample)(jnp.zeros(2)), [1.0, 1.0], rtol=1e-6)
+    np.testing.assert_allclose(jax.vmap(jax.grad(sample))(jnp.zeros((3, 2))), np.ones((3, 2)), rtol=1e-6)
+
+
+@pytest.mark.parametrize("lower, upper", [(-INF, INF), (-INF, 0.7), (-0.4, INF), (-0.4, 0.7)])
+def test_gradients_through_absent_bounds_are_finite_and_right(lower, upper):
+    """An absent (infinite) bound has a zero gradient, not NaN (autodiff of log_ndtr(-inf) is
+    inf): sampling and the truncated mean, against central differences."""
+    from guided_jax.decode.truncated import truncated_from_uniform
+
+    def draw(mean):  # one reparameterised draw from N(mean, 1) truncated to [lower, upper]
+        return mean + truncated_from_uniform(jnp.float32(0.3), lower - mean, upper - mean)
+
+    def mean_of(mean):
+        return truncated_normal_mean(mean, jnp.float32(1.0), jnp.float32(lower), jnp.float32(upper))
+
+    for f in (draw, mean_of):
+        at, h = jnp.float32(0.1), 1e-2
+        grad = float(jax.grad(f)(at))
+        assert np.isfinite(grad)
+        np.testing.assert_allclose(grad, (float(f(at + h)) - float(f(at - h))) / (2 * h), rtol=2e-3, atol=1e-4)
+
+
 @pytest.mark.parametrize("shape", [(3,), (25, 25, 3), (7, 1, 5)])
 def test_unrolled_threefry_draws_what_jax_random_draws(shape):
     """Bit for bit under jit: typed and legacy keys, one key and vmapped keys."""

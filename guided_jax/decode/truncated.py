@@ -91,17 +91,64 @@ def truncation(lower: Float[Array, "..."], upper: Float[Array, "..."]) -> Trunca
     flip = (lower + upper) > 0  # orient each interval towards the accurate (lower) tail
     a = jnp.where(flip, -upper, lower)
     b = jnp.where(flip, -lower, upper)
-    return Truncation(flip, a, b, log_ndtr(a), log_ndtr(b))
+    return Truncation(flip, a, b, _log_ndtr_of_bound(a), _log_ndtr_of_bound(b))
+
+
+def _log_ndtr_of_bound(x):
+    """log Phi(x), elementwise, with a zero gradient at x = ±inf (an absent bound): autodiff of
+    ``log_ndtr`` there gives inf, which times the zero weight it gets downstream is NaN."""
+    finite = jnp.isfinite(x)
+    return jnp.where(finite, log_ndtr(jnp.where(finite, x, 0.0)), jnp.where(x > 0, 0.0, -jnp.inf))
 
 
 def truncated_quantile(u: Float[Array, "..."], t: Truncation) -> Float[Array, "..."]:
     """The N(0, 1) quantile truncated to ``t``'s interval at ``u`` in (0, 1) (elementwise,
     broadcasting ``u`` against ``t``'s fields: many draws from few intervals pay for the
     intervals' ``log_ndtr`` once)."""
-    # p = Phi(b) * (u + (1 - u) * Phi(a) / Phi(b)), in logs
-    log_p = t.log_b + jnp.log(u + (1.0 - u) * jnp.exp(t.log_a - t.log_b))
-    x = jnp.clip(_quantile(log_p), t.a, t.b)
+    x = jnp.clip(_interval_quantile(u, t.log_a, t.log_b), t.a, t.b)
     return jnp.where(t.flip, -x, x)
+
+
+def _log_p(u, log_a, log_b):  # log p, p = Phi(b) * (u + (1 - u) * Phi(a) / Phi(b))
+    return log_b + jnp.log(u + (1.0 - u) * jnp.exp(log_a - log_b))
+
+
+@jax.custom_jvp
+def _interval_quantile(u, log_a, log_b):
+    """x with log Phi(x) = ``_log_p(u, log_a, log_b)`` (elementwise, broadcasting).
+
+    When every interval is open (``log_a`` all -inf, ``log_b`` all 0: no bound within float32
+    reach, the usual beam search without bounds) that is ``ndtri(u)``, computed directly (a
+    ``lax.cond`` over the whole array, under ``jax.vmap`` too: see ``_quantile``): the log, exp
+    and deep-tail test around it cost more than ndtri itself (beam-25 ``generate`` ~5 % faster
+    on this CPU, identical trajectories: benchmarks/RESULTS.md, session 18)."""
+    return _interval_quantile_any(u, log_a, log_b)
+
+
+@_interval_quantile.defjvp
+def _interval_quantile_jvp(primals, tangents):
+    x = _interval_quantile(*primals)
+    log_p, d_log_p = jax.jvp(_log_p, primals, tangents)
+    return x, d_log_p * jnp.exp(log_p + 0.5 * x**2 + _HALF_LOG_2PI)  # dx/dlog_p = Phi(x) / phi(x)
+
+
+@jax.custom_batching.custom_vmap
+def _interval_quantile_any(u, log_a, log_b):
+    shape = jnp.broadcast_shapes(jnp.shape(u), jnp.shape(log_a), jnp.shape(log_b))
+    is_open = jnp.all(log_a == -jnp.inf) & jnp.all(log_b == 0.0)
+    open_ = lambda: jnp.broadcast_to(ndtri(u), shape)  # noqa: E731
+    general = lambda: jnp.broadcast_to(_quantile(_log_p(u, log_a, log_b)), shape)  # noqa: E731
+    return jax.lax.cond(is_open, open_, general)
+
+
+@_interval_quantile_any.def_vmap
+def _interval_quantile_batched(axis_size, in_batched, *args):
+    """Elementwise: the batch is more elements, once each batched argument's leading batch axis
+    is aligned with the others (unit axes inserted after it up to the common rank)."""
+    rank = max(jnp.ndim(a) - b for a, b in zip(args, in_batched))
+    aligned = [a.reshape(a.shape[:1] + (1,) * (rank + 1 - a.ndim) + a.shape[1:]) if b else a
+               for a, b in zip(args, in_batched)]  # fmt: skip
+    return _interval_quantile_any(*aligned), True
 
 
 def truncated_from_uniform(
@@ -142,7 +189,12 @@ def truncated_normal_mean(mean, std, lower, upper):
     a, b = (lower - mean) / std, (upper - mean) / std
     flip = (a + b) > 0  # as in sampling: work in the lower tail, where log_ndtr is accurate
     a, b = jnp.where(flip, -b, a), jnp.where(flip, -a, b)
-    log_z = log_ndtr(b) + jnp.log1p(-jnp.exp(log_ndtr(a) - log_ndtr(b)))
-    pdf = lambda x: jnp.exp(-0.5 * x**2 - _HALF_LOG_2PI - log_z)  # phi(x) / Z  # noqa: E731
+    log_a, log_b = _log_ndtr_of_bound(a), _log_ndtr_of_bound(b)
+    log_z = log_b + jnp.log1p(-jnp.exp(log_a - log_b))
+
+    def pdf(x):  # phi(x) / Z, 0 at an absent bound (with a zero gradient there, not NaN)
+        finite = jnp.isfinite(x)
+        return jnp.where(finite, jnp.exp(-0.5 * jnp.where(finite, x, 0.0) ** 2 - _HALF_LOG_2PI - log_z), 0.0)
+
     m = pdf(a) - pdf(b)
     return mean + std * jnp.where(flip, -m, m)
