@@ -4,6 +4,8 @@ interleaved in one process.
     python benchmarks/ab_flag.py guided_jax.decode.cache CPU_KERNEL --width 64
     python benchmarks/ab_flag.py guided_jax.decode.cpu_kernel THREADS --values 1 0
     taskset -c 1 python benchmarks/ab_flag.py guided_jax.decode.cache ANCESTRY_CACHE --calls 60
+    git worktree add /tmp/base HEAD && python benchmarks/ab_flag.py guided_jax.decode.cpu_kernel TARGET \
+        --baseline-kernel /tmp/base --values "'guided_jax_beam_step_baseline'" "'guided_jax_beam_step'"
 
 This VM's speed drifts by up to 40 % between processes run minutes apart (benchmarks/RESULTS.md),
 so a change worth a few per cent is invisible when its A and B run in separate processes. Here
@@ -11,6 +13,9 @@ both programs are compiled first (the switch is read when a program is traced), 
 alternately, A B, B A, ..., so drift falls on both alike. Prints the largest difference between
 their trajectories (0 for a pure speed change) and each one's median, minimum and 10th
 percentile. Problem: ``decode_problem`` (compact config, ``--width``, 3 spheres, one start and goal).
+``--baseline-kernel DIR`` builds the CPU kernels from another checkout's sources (a git worktree
+of the baseline) and registers them as ``cpu_kernel.TARGET + "_baseline"`` (and the penalty's
+likewise): two builds of the C++ kernel, A/B in one process.
 """
 
 from __future__ import annotations
@@ -36,10 +41,14 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=32, help="embed_dim of the compact config")
     parser.add_argument("--beams", type=int, default=25)
     parser.add_argument("--calls", type=int, default=60, help="calls of each program")
+    parser.add_argument("--baseline-kernel", metavar="DIR",
+                        help="register the CPU kernels built from DIR's sources as TARGET + '_baseline'")  # fmt: skip
     parser.add_argument("--stream", action="store_true",
                         help="time StreamStepper ticks (--calls episodes of each), not generate")  # fmt: skip
     args = parser.parse_args()
     jax.config.update("jax_cpu_enable_async_dispatch", False)
+    if args.baseline_kernel:
+        register_baseline_kernel(args.baseline_kernel)
     module = importlib.import_module(args.module)
     if not hasattr(module, args.flag):
         raise SystemExit(f"{args.module} has no attribute {args.flag!r}")
@@ -70,6 +79,31 @@ def main() -> None:
         t = np.array(times[value])
         print(f"{args.flag}={value}: median {np.median(t):.2f} ms, min {t.min():.2f}, p10 {np.quantile(t, 0.1):.2f} "
               f"({jax.devices()[0]}, width {args.width}, beam {args.beams})")  # fmt: skip
+
+
+def register_baseline_kernel(checkout: str) -> None:
+    """Build ``checkout``'s copy of the CPU kernels and register them under ``_baseline`` names."""
+    import ctypes
+    from pathlib import Path
+
+    from guided_jax.decode import cpu_kernel
+
+    if not cpu_kernel.available():
+        raise SystemExit("the CPU kernel is unavailable here")
+    here = Path(cpu_kernel.__file__).parent
+    there = Path(checkout) / here.relative_to(Path(cpu_kernel.__file__).parents[3])
+    sources, headers = cpu_kernel.SOURCES, cpu_kernel.HEADERS
+    present = lambda files: tuple(there / p.name for p in files if (there / p.name).exists())  # noqa: E731  (older: fewer)
+    theirs = present(sources)
+    try:
+        cpu_kernel.SOURCES, cpu_kernel.HEADERS = theirs, present(headers)
+        library = ctypes.cdll.LoadLibrary(str(cpu_kernel.build(cpu_kernel._compiler())))
+    finally:
+        cpu_kernel.SOURCES, cpu_kernel.HEADERS = sources, headers
+    symbols = {cpu_kernel.TARGET: "GuidedJaxBeamStep", cpu_kernel.PENALTY_TARGET: "GuidedJaxSweptPenalty"}
+    for target, symbol in symbols.items():
+        jax.ffi.register_ffi_target(target + "_baseline", jax.ffi.pycapsule(getattr(library, symbol)), platform="cpu")
+    print(f"baseline kernels: {', '.join(p.name for p in theirs)} from {there}")
 
 
 class _Compiled:

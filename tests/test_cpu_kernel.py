@@ -64,8 +64,8 @@ def _problem():
 
 @pytest.mark.parametrize("search", ["beam", "cbs"])
 def test_kernel_generates_the_xla_trajectories(search, monkeypatch):
-    """``generate`` with beams through the kernel (and the obstacle penalty through its call)
-    equals the XLA beam search (float32 rounding)."""
+    """``generate`` with beams through the kernel (and the obstacle penalty and top-k through
+    their calls) equals the XLA beam search (float32 rounding)."""
     model, start, goal, items = _problem()
     if search == "cbs":
         items.append(gj.ViaPoint(8, 0.5 * (start + goal), 0.01))
@@ -79,6 +79,7 @@ def test_kernel_generates_the_xla_trajectories(search, monkeypatch):
     for on in (False, True):  # the decoder step and the obstacle penalty as XLA ops, then as calls
         monkeypatch.setattr(cache_module, "CPU_KERNEL", on)
         monkeypatch.setattr(beam_module, "CPU_PENALTY", on)
+        monkeypatch.setattr(beam_module, "CPU_TOP_K", on)
         jax.clear_caches()  # the layout is read when the program is traced
         results.append(run())
     jax.clear_caches()
@@ -190,3 +191,23 @@ def test_kernel_penalty_equals_the_spheres_penalty():
     close(vmapped, jax.vmap(reference)(*points, batch))
     shared = jax.vmap(lambda *a: cpu_kernel.swept_penalty(*a, spheres, grow))(*points)  # spheres broadcast
     close(shared[0], expected)
+
+
+def test_kernel_top_k_is_lax_top_k_bit_for_bit():
+    """``cpu_kernel.top_k`` returns what ``lax.top_k`` returns: values and indices, ties to the
+    lower index (the beam search's masked NEG scores), NaN, ±inf and ±0 in total order, leading
+    axes, vmapped, and k = 1 and k = N; a bad k is refused."""
+    x = jax.random.normal(jax.random.key(9), (4, 625))
+    x = x.at[0, ::3].set(-1e30).at[1, 100:140].set(0.25)  # ties: masked candidates, a run of equal scores
+    special = jnp.array([jnp.nan, -jnp.nan, jnp.inf, -jnp.inf, 0.0, -0.0, 1.0, 1.0, -2.0, jnp.nan])
+    x = x.at[2, :10].set(special).at[3, 600:].set(-jnp.inf)
+    for k in (1, 25, 625):
+        for a, b in zip(jax.jit(lambda x: cpu_kernel.top_k(x, k))(x), jax.lax.top_k(x, k), strict=True):  # noqa: B023
+            np.testing.assert_array_equal(np.asarray(a).view(np.int32), np.asarray(b).view(np.int32))
+    rows = x.reshape(2, 2, 625)
+    for a, b in zip(jax.vmap(lambda r: cpu_kernel.top_k(r, 25))(rows), jax.lax.top_k(rows, 25), strict=True):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="1 <= k <= N"):
+        cpu_kernel.top_k(x, 626)
+    with pytest.raises(ValueError, match="float32"):
+        cpu_kernel.top_k(x.astype(jnp.float16), 3)

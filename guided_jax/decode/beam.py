@@ -180,6 +180,22 @@ def _cpu_penalty() -> bool:
     return cpu_kernel.switched_on(CPU_PENALTY, "CPU_PENALTY")
 
 
+# The selection's top-k as one compiled CPU call (``cpu_kernel.top_k``, ``lax.top_k`` bit for bit):
+# beam-25 ``generate`` ~2 % faster on this CPU (benchmarks/RESULTS.md, session 18). False: off;
+# True: on (an error where the kernel cannot be built); None (the default): on CPUs where it
+# builds. Read when a program is traced.
+CPU_TOP_K: bool | None = None
+
+
+def top_k(values, k: int):
+    """``lax.top_k(values, k)``, by the compiled CPU call where ``CPU_TOP_K`` says so."""
+    from guided_jax.decode import cpu_kernel
+
+    if cpu_kernel.switched_on(CPU_TOP_K, "CPU_TOP_K"):
+        return cpu_kernel.top_k(values, k)
+    return jax.lax.top_k(values, k)
+
+
 def score_predictive(u, predictive: BeamPredictive, mean, std, x_t, score, j, cons, norm, kinematics, *, goal,
                      horizon):  # fmt: skip
     """:func:`score_draws` from the step's :func:`beam_predictive`.
@@ -256,7 +272,7 @@ def beam_generate(
         )  # (S, S, d), (S, S), (S, S), (S, S)
         first = (j == 1) & (jnp.arange(S) > 0)  # all beams start equal: only beam 0 proposes
         total = jnp.where(first[:, None], NEG, total).reshape(-1)
-        top_score, index = jax.lax.top_k(total, S)
+        top_score, index = top_k(total, S)
         parent = index // S
         x = cand.reshape(-1, cand.shape[-1])[index]
         body = body[parent].at[:, j - 1].set(x)

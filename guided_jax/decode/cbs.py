@@ -62,7 +62,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from guided_jax.decode.beam import NEG, score_candidates
+from guided_jax.decode.beam import NEG, score_candidates, top_k
 from guided_jax.decode.cache import decode_beams, init_cache, tile_beams
 from guided_jax.decode.constraints import Constraints
 from guided_jax.decode.generate import GenerateResult, _normalised, _satisfaction, _via_reached
@@ -75,7 +75,7 @@ def _bank_select(total, bank, valid, banks: int, beams: int):
     banks (highest first), each bank in order of ``total``. Returns indices and validity."""
 
     def best_of(b):
-        _, index = jax.lax.top_k(jnp.where(valid & (bank == b), total, NEG), beams)
+        _, index = top_k(jnp.where(valid & (bank == b), total, NEG), beams)
         return index, valid[index] & (bank[index] == b)
 
     index, ok = jax.vmap(best_of)(jnp.arange(banks - 1, -1, -1))  # (banks, S), highest bank first

@@ -1,16 +1,16 @@
-"""The beam-search decoder step, and the candidates' obstacle penalty, as compiled CPU calls
-(XLA FFI custom calls).
+"""The beam-search decoder step, the candidates' obstacle penalty and the selection's top-k, as
+compiled CPU calls (XLA FFI custom calls).
 
 XLA CPU runs a KV-cached beam step of the decoder as ~170 small ops of ~1 µs each (benchmarks/
 RESULTS.md, session 10); ``beam_step.cc`` does the same step in one call (:func:`beam_step`, its
-beams split over XLA's intra-op threads: ``THREADS``) and ``swept_penalty.cc`` the swept-step
-sphere penalty of every candidate in another (:func:`swept_penalty`; both include
-``ffi_common.h``). The library is compiled on first use with the machine's C++ compiler against
-the installed jaxlib's FFI headers, cached in ``$GUIDED_JAX_CACHE`` (default
-``~/.cache/guided_jax``) under a name that hashes the sources, jaxlib version, compiler and CPU
-flags, and registered with XLA. Where no compiler is found or the build fails,
-:func:`available` is False (with one warning) and decoding stays in XLA ops.
-``GUIDED_JAX_CPU_KERNEL=0`` turns both calls off.
+beams split over XLA's intra-op threads: ``THREADS``), ``swept_penalty.cc`` the swept-step
+sphere penalty of every candidate in another (:func:`swept_penalty`), and ``top_k.cc`` what
+``lax.top_k`` computes (:func:`top_k`); all include ``ffi_common.h``. The library is compiled
+on first use with the machine's C++ compiler against the installed jaxlib's FFI headers,
+cached in ``$GUIDED_JAX_CACHE`` (default ``~/.cache/guided_jax``) under a name that hashes the
+sources, jaxlib version, compiler and CPU flags, and registered with XLA. Where no compiler is
+found or the build fails, :func:`available` is False (with one warning) and decoding stays in
+XLA ops. ``GUIDED_JAX_CPU_KERNEL=0`` turns every call off.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-SOURCES = (Path(__file__).with_name("beam_step.cc"), Path(__file__).with_name("swept_penalty.cc"))
+SOURCES = tuple(Path(__file__).with_name(name) for name in ("beam_step.cc", "swept_penalty.cc", "top_k.cc"))
 HEADERS = (Path(__file__).with_name("ffi_common.h"),)
 
 
@@ -49,6 +49,7 @@ def _threads_from_environment() -> int:
 THREADS = _threads_from_environment()
 TARGET = "guided_jax_beam_step"
 PENALTY_TARGET = "guided_jax_swept_penalty"
+TOP_K_TARGET = "guided_jax_top_k"
 # -fno-trapping-math lets the compiler vectorise min/max and floor (the exp); no reassociation
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-w", "-fno-trapping-math", "-fno-math-errno")
 if platform.machine().lower() in ("x86_64", "amd64"):
@@ -112,6 +113,7 @@ def available() -> bool:
         library = ctypes.cdll.LoadLibrary(str(build(compiler)))
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(library.GuidedJaxBeamStep), platform="cpu")
         jax.ffi.register_ffi_target(PENALTY_TARGET, jax.ffi.pycapsule(library.GuidedJaxSweptPenalty), platform="cpu")
+        jax.ffi.register_ffi_target(TOP_K_TARGET, jax.ffi.pycapsule(library.GuidedJaxTopK), platform="cpu")
     except (OSError, RuntimeError, AttributeError) as error:
         warnings.warn(f"the CPU beam-step kernel is unavailable ({error}); beam decoding runs as XLA ops", stacklevel=2)
         return False
@@ -192,3 +194,19 @@ def swept_penalty(last, cand, after, spheres, grow: float) -> jax.Array:
     result = jax.ShapeDtypeStruct(cand.shape[1:], jnp.float32)
     call = jax.ffi.ffi_call(PENALTY_TARGET, result, vmap_method="expand_dims")
     return call(f32(last), f32(cand), f32(after), f32(spheres.center), radius, weight, active, grow=np.float32(grow))
+
+
+def top_k(values, k: int) -> tuple[jax.Array, jax.Array]:
+    """``jax.lax.top_k(values, k)`` bit for bit (float32 ``values`` (..., N), any leading axes):
+    the k largest of each row, descending, ties to the lower index, floats in total order."""
+    if not available():
+        raise RuntimeError("the CPU beam-step kernel is unavailable (see the warning)")
+    values = jnp.asarray(values)
+    if values.dtype != jnp.float32 or values.ndim < 1 or not 1 <= k <= values.shape[-1]:
+        raise ValueError(
+            f"top_k: float32 values (..., N) and 1 <= k <= N expected; got {values.dtype}{values.shape}, k={k}"
+        )
+    shape = (*values.shape[:-1], k)
+    results = (jax.ShapeDtypeStruct(shape, jnp.float32), jax.ShapeDtypeStruct(shape, jnp.int32))
+    call = jax.ffi.ffi_call(TOP_K_TARGET, results, vmap_method="broadcast_all")
+    return call(values, k=np.int64(k))

@@ -119,19 +119,28 @@ GUIDED_JAX_INLINE float sum8(const float* x, int64_t n) {
   return total + ((part[0] + part[4]) + (part[1] + part[5])) + ((part[2] + part[6]) + (part[3] + part[7]));
 }
 
-// LayerNorm over the last axis of x (rows, dim), into y (may be x); dim <= 1024.
+// LayerNorm over the last axis of x (rows, dim), into y (may be x); dim <= 1024. The rows' inverse
+// standard deviations are computed together, 64 rows at a time: one row's sqrt and divide
+// after another was a serial chain (a third of the norm's time, measured).
 void layer_norm(const float* x, int64_t rows, int64_t dim, const float* scale, const float* offset, float eps,
                 float* y) {
-  float centred[1024];
-  for (int64_t r = 0; r < rows; ++r) {
-    const float* xr = x + r * dim;
-    const float mean = sum8(xr, dim) / static_cast<float>(dim);
-    for (int64_t i = 0; i < dim; ++i) centred[i] = xr[i] - mean;
-    float squares[1024];
-    for (int64_t i = 0; i < dim; ++i) squares[i] = centred[i] * centred[i];
-    const float inv = 1.0f / std::sqrt(sum8(squares, dim) / static_cast<float>(dim) + eps);
-    float* yr = y + r * dim;
-    for (int64_t i = 0; i < dim; ++i) yr[i] = centred[i] * inv * scale[i] + offset[i];
+  constexpr int64_t kChunk = 64;
+  float centred[1024], squares[1024], means[kChunk], inv[kChunk];
+  for (int64_t r0 = 0; r0 < rows; r0 += kChunk) {
+    const int64_t count = std::min(kChunk, rows - r0);
+    for (int64_t r = 0; r < count; ++r) {
+      const float* xr = x + (r0 + r) * dim;
+      const float mean = sum8(xr, dim) / static_cast<float>(dim);
+      for (int64_t i = 0; i < dim; ++i) centred[i] = xr[i] - mean;
+      for (int64_t i = 0; i < dim; ++i) squares[i] = centred[i] * centred[i];
+      means[r] = mean, inv[r] = sum8(squares, dim) / static_cast<float>(dim) + eps;
+    }
+    for (int64_t r = 0; r < count; ++r) inv[r] = 1.0f / std::sqrt(inv[r]);
+    for (int64_t r = 0; r < count; ++r) {
+      const float* xr = x + (r0 + r) * dim;
+      float* yr = y + (r0 + r) * dim;
+      for (int64_t i = 0; i < dim; ++i) yr[i] = (xr[i] - means[r]) * inv[r] * scale[i] + offset[i];
+    }
   }
 }
 
@@ -219,18 +228,59 @@ const float* block_input(const Dims& m, const Block& block, const float* h, floa
   return x;
 }
 
-// Softmax of each head's scores sc[h * n .. h * n + n) in place; their sums in totals (H).
+// The largest of x[0 .. n) (n >= 1), by 8 partial maxima (a reduction the compiler vectorises).
+GUIDED_JAX_INLINE float max8(const float* x, int64_t n) {
+  float part[8];
+  for (int j = 0; j < 8; ++j) part[j] = x[0];
+  int64_t i = 0;
+  for (; i + 8 <= n; i += 8)
+    for (int j = 0; j < 8; ++j) part[j] = std::max(part[j], x[i + j]);
+  float top = x[0];
+  for (; i < n; ++i) top = std::max(top, x[i]);
+  for (int j = 0; j < 8; ++j) top = std::max(top, part[j]);
+  return top;
+}
+
+// Softmax of each head's scores sc[h * n .. h * n + n) in place, unnormalised: exp(s - max); their
+// sums in totals (H). The exps in their own loop, summed by sum8: all of it vectorises.
 void softmax_rows(float* sc, int64_t n, int64_t H, float* totals) {
   for (int64_t hd = 0; hd < H; ++hd) {
     float* row = sc + hd * n;
-    float top = row[0];
-    for (int64_t t = 1; t < n; ++t) top = std::max(top, row[t]);
-    float total = 0.0f;
-    for (int64_t t = 0; t < n; ++t) {
-      row[t] = fast_exp(row[t] - top);
-      total += row[t];
+    const float top = max8(row, n);
+    for (int64_t t = 0; t < n; ++t) row[t] = fast_exp(row[t] - top);
+    totals[hd] = sum8(row, n);
+  }
+}
+
+// sum_i a[i] * b[i] over [0, n), by 8 partial sums of fmas.
+GUIDED_JAX_INLINE float dot8(const float* a, const float* b, int64_t n) {
+  float part[8] = {0, 0, 0, 0, 0, 0, 0, 0};
+  int64_t i = 0;
+  for (; i + 8 <= n; i += 8)
+    for (int j = 0; j < 8; ++j) part[j] = std::fma(a[i + j], b[i + j], part[j]);
+  float total = 0.0f;
+  for (; i < n; ++i) total = std::fma(a[i], b[i], total);
+  return total + ((part[0] + part[4]) + (part[1] + part[5])) + ((part[2] + part[6]) + (part[3] + part[7]));
+}
+
+// One query's cross-attention onto K precomputed keys and values (H, dh, K) (latent index
+// last: each product runs along K in vector lanes), into mixed (H dh); sc: H K scratch.
+void attend_latents(const float* q, const float* keys, const float* values, int64_t H, int64_t dh, int64_t K,
+                    float scale, float* sc, float* mixed) {
+  float totals[256];  // H <= 256 (checked)
+  for (int64_t hd = 0; hd < H; ++hd) {
+    float* row = sc + hd * K;
+    for (int64_t k = 0; k < K; ++k) row[k] = 0.0f;
+    for (int64_t i = 0; i < dh; ++i) {
+      const float qi = q[hd * dh + i] * scale;
+      const float* key = keys + (hd * dh + i) * K;
+      for (int64_t k = 0; k < K; ++k) row[k] = std::fma(qi, key[k], row[k]);
     }
-    totals[hd] = total;
+  }
+  softmax_rows(sc, K, H, totals);
+  for (int64_t hd = 0; hd < H; ++hd) {
+    const float inv = 1.0f / totals[hd];
+    for (int64_t i = 0; i < dh; ++i) mixed[hd * dh + i] = dot8(sc + hd * K, values + (hd * dh + i) * K, K) * inv;
   }
 }
 
@@ -412,7 +462,6 @@ void beam_step(const Dims& m, const Weights& w, const float* token, const float*
   for (int64_t r = 0; r < n; ++r)
     for (int64_t i = 0; i < D; ++i) h[r * D + i] += position[i];
   const int64_t row_stride = m.layers * 2 * B * D;  // one position of the cache
-  float totals[256];
   for (int64_t l = 0; l < m.layers; ++l) {
     const Layer& layer = w.layers[l];
     // causal self-attention: positions 0 .. p-1 from the cache through the ancestor table, p from kv
@@ -439,24 +488,8 @@ void beam_step(const Dims& m, const Weights& w, const float* token, const float*
       const float* cv = context_values + l * D * K;
       const float* xc = block_input(m, ca, h, s.x.data(), n);
       dense(xc, n, D, ca.w_in, ca.b_in, D, s.q.data());
-      for (int64_t r = 0; r < n; ++r) {
-        const float* q = s.q.data() + r * D;
-        float* sc = s.scores.data();
-        for (int64_t k = 0; k < K; ++k)
-          for (int64_t hd = 0; hd < H; ++hd) {
-            float acc = 0.0f;
-            for (int64_t i = 0; i < dh; ++i) acc += q[hd * dh + i] * ck[(hd * dh + i) * K + k];
-            sc[hd * K + k] = acc * scale;
-          }
-        softmax_rows(sc, K, H, totals);
-        float* mixed = s.mixed.data() + r * D;
-        for (int64_t hd = 0; hd < H; ++hd)
-          for (int64_t i = 0; i < dh; ++i) {
-            float acc = 0.0f;
-            for (int64_t k = 0; k < K; ++k) acc += sc[hd * K + k] * cv[(hd * dh + i) * K + k];
-            mixed[hd * dh + i] = acc / totals[hd];
-          }
-      }
+      for (int64_t r = 0; r < n; ++r)
+        attend_latents(s.q.data() + r * D, ck, cv, H, dh, K, scale, s.scores.data(), s.mixed.data() + r * D);
       dense(s.mixed.data(), n, D, ca.w_out, ca.b_out, D, s.out.data());
     }
     residual(m, ca, h, s.out.data(), n);
