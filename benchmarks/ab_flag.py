@@ -121,20 +121,20 @@ class _Compiled:
 
 def stream_ab(module, args, values, model, start, goal, cons, horizon: int = 64) -> None:
     """StreamStepper ticks at ``--beams`` with the switch at each value: whole episodes of
-    horizon - 2 setpoints, a fresh (untimed) ``stream_init`` after each, ticks of A and B interleaved."""
+    horizon - 2 setpoints, each from the same (untimed) ``stream_init`` state, ticks of A and B interleaved."""
     fresh = lambda: stream_init(model, start, goal, key=jax.random.key(1), beam_size=args.beams, horizon=horizon)  # noqa: E731
-    steppers, states = {}, {}
+    steppers, first = {}, {}
     for value in values:
         setattr(module, args.flag, value)
         jax.clear_caches()
         steppers[value] = StreamStepper(model)
         steppers[value]._step = _Compiled(steppers[value]._step)
-        states[value] = fresh()
-        jax.block_until_ready(steppers[value](states[value], cons))  # compiled with this value
+        first[value] = fresh()  # made with this value too (the switch may change the state's layout)
+        jax.block_until_ready(steppers[value](first[value], cons))  # compiled with this value
     setpoints = {v: [] for v in values}
     times = {v: [] for v in values}
     for episode in range(args.calls):
-        states = {v: fresh() for v in values}
+        states = dict(first)  # each episode from the same first state (steps return new states)
         for _ in range(horizon - 2):
             for value in values if episode % 2 else values[::-1]:
                 started = time.perf_counter()

@@ -149,17 +149,28 @@ def test_bad_input_is_reported_before_compilation(model):
         generate(m, jnp.zeros(3), jnp.zeros(3), key=jax.random.key(0), horizon=500)
 
 
-def test_beam_of_width_one_equals_plain_sampling(model):
+@pytest.mark.parametrize("cpu_kernel", [False, True])
+def test_beam_of_width_one_equals_plain_sampling(model, cpu_kernel, monkeypatch):
+    """Plain sampling decodes by XLA ops; beam search of width 1 equals it, exactly through the
+    same ops and to float32 rounding through the compiled CPU step (where it builds)."""
+    from guided_jax.decode import cache as cache_module
+    from guided_jax.decode import cpu_kernel as kernel
     from guided_jax.decode.beam import beam_generate
     from guided_jax.decode.generate import latent, plain_generate
 
+    if cpu_kernel and not kernel.available():
+        pytest.skip("no C++ compiler for the CPU kernel")
+    monkeypatch.setattr(cache_module, "CPU_KERNEL", cpu_kernel)
+    jax.clear_caches()  # read when the beams are tiled, at trace time
     m, data = model
     start, goal = jnp.asarray(data.ee[6, 0]), jnp.asarray(data.ee[6, -1])
     cons = Constraints.create(3, velocity=(-0.05, 0.05), via_times=[5], via_positions=[data.ee[6, 5]])
     z = latent(m, start, goal, jax.random.key(7), jnp.zeros((H, 3)), H, False)
     plain = plain_generate(m, start, goal, cons, jax.random.key(8), z, 1.5, H)
     beam = beam_generate(m, start, goal, cons, jax.random.key(8), z, 1.5, None, H, 1)
-    np.testing.assert_allclose(beam.trajectory, plain.trajectory, rtol=1e-6, atol=1e-7)
+    jax.clear_caches()
+    tolerance = dict(rtol=1e-5, atol=1e-6) if cpu_kernel else dict(rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(beam.trajectory, plain.trajectory, **tolerance)
     np.testing.assert_allclose(beam.log_prob, plain.log_prob, rtol=1e-5)
 
 

@@ -72,9 +72,11 @@ def _ancestry() -> bool:
 
 
 # Beams decoded on CPU by one compiled call per step (``decode/cpu_kernel``: the same function as
-# ``_advance`` in the ancestry layout, tested against it) instead of ~170 XLA ops. False: off;
-# True: on (an error where it cannot be built); None (the default): on CPUs where it builds. Read
-# when beams are tiled (``tile_beams``), i.e. when a program is traced.
+# ``_advance`` in the ancestry layout, tested against it) instead of ~170 XLA ops; streaming too,
+# as one beam (``single_history``: a StreamStepper tick ~30 % faster on this CPU, RESULTS.md,
+# session 18). False: off; True: on (an error where it cannot be built); None (the default): on
+# CPUs where it builds. Read when beams are tiled (``tile_beams``) or a stream starts
+# (``single_history``), i.e. when a program is traced.
 CPU_KERNEL: bool | None = None
 
 
@@ -269,18 +271,13 @@ def tile_beams(cache: DecoderCache, beams: int, decoder: Decoder | None = None) 
     """``beams`` copies of one cache: keys/values (beams, H, dh, S) per layer, previous (beams, d);
     in the ancestry layout (``ANCESTRY_CACHE``) keys/values (S, beams, H, dh) and ancestors
     (beams, S); for the compiled CPU step (``CPU_KERNEL``, which needs the input-major ``decoder``)
-    keys (S, L, 2, beams, D), ancestors and the packed weights; for one beam, the cache itself."""
+    keys (S, L, 2, beams, D), ancestors and the packed weights (one beam included); otherwise,
+    for one beam, the cache itself."""
+    if decoder is not None and _cpu_kernel():  # one beam too: one call per step beats XLA's ops
+        return _kernel_layout(cache, beams, decoder)
     if beams == 1:
         return cache
     tile = lambda a: jnp.broadcast_to(a, (beams, *a.shape))  # noqa: E731
-    if decoder is not None and _cpu_kernel():
-        from guided_jax.decode.cpu_kernel import pack_decoder
-
-        kv = jnp.stack([jnp.stack(pair) for pair in zip(cache.keys, cache.values, strict=True)])  # (L, 2, H, dh, S)
-        kv = jnp.moveaxis(kv.reshape(*kv.shape[:2], -1, kv.shape[-1]), -1, 0)  # (S, L, 2, D)
-        kv = jnp.broadcast_to(kv[:, :, :, None], (kv.shape[0], kv.shape[1], 2, beams, kv.shape[-1]))
-        return cache._replace(keys=(kv,), values=(), previous=tile(cache.previous), weights=pack_decoder(decoder),
-                              ancestors=jnp.zeros((beams, kv.shape[0]), jnp.int32))  # fmt: skip
     if _ancestry():  # (H, dh, S) -> (S, B, H, dh); every beam's history is beam 0's so far
         rows = lambda a: jnp.broadcast_to(jnp.moveaxis(a, -1, 0)[:, None], (a.shape[-1], beams, *a.shape[:-1]))  # noqa: E731
         return cache._replace(keys=jax.tree.map(rows, cache.keys), values=jax.tree.map(rows, cache.values),
@@ -288,6 +285,31 @@ def tile_beams(cache: DecoderCache, beams: int, decoder: Decoder | None = None) 
                               ancestors=jnp.zeros((beams, cache.keys[0].shape[-1]), jnp.int32))  # fmt: skip
     return cache._replace(keys=jax.tree.map(tile, cache.keys), values=jax.tree.map(tile, cache.values),
                           previous=tile(cache.previous))  # fmt: skip
+
+
+def _kernel_layout(cache: DecoderCache, beams: int, decoder: Decoder) -> DecoderCache:
+    """``beams`` copies of one cache in the compiled CPU step's layout: keys (S, L, 2, beams, D),
+    values empty, previous (beams, d), ancestors (beams, S), the packed weights."""
+    from guided_jax.decode.cpu_kernel import pack_decoder
+
+    kv = jnp.stack([jnp.stack(pair) for pair in zip(cache.keys, cache.values, strict=True)])  # (L, 2, H, dh, S)
+    kv = jnp.moveaxis(kv.reshape(*kv.shape[:2], -1, kv.shape[-1]), -1, 0)  # (S, L, 2, D)
+    kv = jnp.broadcast_to(kv[:, :, :, None], (kv.shape[0], kv.shape[1], 2, beams, kv.shape[-1]))
+    previous = jnp.broadcast_to(cache.previous, (beams, *cache.previous.shape))
+    ancestors = jnp.zeros((beams, kv.shape[0]), jnp.int32)
+    return cache._replace(keys=(kv,), values=(), previous=previous, weights=pack_decoder(decoder), ancestors=ancestors)
+
+
+def single_history(cache: DecoderCache, decoder: Decoder) -> DecoderCache:
+    """One history to be decoded by :func:`decode_beams` with one token per step (streaming): on
+    CPUs where ``CPU_KERNEL`` says so, in the compiled step's layout with one beam (one call per
+    step instead of ~170 XLA ops); otherwise the cache itself."""
+    return _kernel_layout(cache, 1, decoder) if _cpu_kernel() else cache
+
+
+def capacity(cache: DecoderCache) -> int:
+    """The positions ``cache`` holds (static), whatever its layout."""
+    return cache.ancestors.shape[-1] if cache.ancestors is not None else cache.keys[0].shape[-1]
 
 
 def _single(cache: DecoderCache) -> bool:

@@ -23,8 +23,9 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from guided_jax.decode.beam import score_draws, step_draws
-from guided_jax.decode.cache import DecoderCache, decode_step, init_cache
+from guided_jax.decode.cache import DecoderCache, capacity, decode_beams, init_cache, single_history
 from guided_jax.decode.constraints import Constraints, as_constraints
+from guided_jax.decode.cpu_kernel import pack_decoder
 from guided_jax.decode.generate import (
     _check_key,
     _check_temperature,
@@ -35,6 +36,7 @@ from guided_jax.decode.generate import (
     _within_jit,
     latent,
 )
+from guided_jax.model.attention import input_major
 from guided_jax.model.trained import TrajectoryModel
 
 
@@ -52,6 +54,10 @@ class StreamState(eqx.Module):
     temperature: Float[Array, ""]
     feasible: Bool[Array, ""]
     beams: int = eqx.field(static=True)
+    # the cache is in the compiled CPU step's layout (one beam), its packed weights left out: each
+    # step packs them from the model (constants under StreamStepper), since every array of the
+    # state is written anew per step (the weights' copy was 50-68 of a tick's ~850 µs, measured)
+    kernel: bool = eqx.field(static=True, default=False)
 
 
 def stream_init(
@@ -93,11 +99,12 @@ def _init(model, start, goal, z, key, temperature, horizon: int, beams: int) -> 
     s, g = norm.encode(start), norm.encode(goal)
     cache, _, _ = init_cache(decoder, z, s, g, horizon, horizon)
     # init_cache wrote goal and start; roll the start back to "pending" by resetting length
-    cache = cache._replace(length=jnp.asarray(1), previous=g)
+    cache = single_history(cache._replace(length=jnp.asarray(1), previous=g), input_major(decoder))
+    kernel = cache.weights is not None
     draws = jax.vmap(lambda k: step_draws(k, 1, beams, s.shape[0])[0])(jax.random.split(key, horizon - 2))
     return StreamState(
-        cache=cache, pending=s, previous=s, score=jnp.float32(0), step=jnp.asarray(1), draws=draws, goal=g,
-        temperature=temperature, feasible=jnp.asarray(True), beams=beams,
+        cache=cache._replace(weights=None), pending=s, previous=s, score=jnp.float32(0), step=jnp.asarray(1),
+        draws=draws, goal=g, temperature=temperature, feasible=jnp.asarray(True), beams=beams, kernel=kernel,
     )  # fmt: skip
 
 
@@ -190,7 +197,7 @@ def _flag(value: bool) -> Array:
 
 def _step(model, state: StreamState, cons: Constraints, observed, use_observed, kinematics):
     norm = model.normalizer
-    horizon = state.cache.keys[0].shape[-1]  # (H, dh, capacity): capacity = horizon
+    horizon = capacity(state.cache)  # capacity = horizon
     done = state.step >= horizon - 1  # past the last sample: keep the state, return the goal
     # one conditional rather than a select of every state array (fewer ops per control tick)
     return jax.lax.cond(
@@ -204,7 +211,12 @@ def _advance_stream(model, state: StreamState, cons: Constraints, observed, use_
     norm, decoder, R = model.normalizer, model.cvae.decoder, state.beams
     ncons = _normalised(cons, norm.mean, norm.scale)
     token = jnp.where(use_observed, norm.encode(observed), state.pending)
-    cache, mean, std = decode_step(decoder, state.cache, token)
+    cache = state.cache
+    if state.kernel:  # the compiled CPU step, which reads its dims off the input-major form
+        decoder = input_major(decoder)
+        cache = cache._replace(weights=pack_decoder(decoder))
+    cache, mean, std = decode_beams(decoder, cache, token[None])  # one history: one "beam"
+    cache, mean, std = cache._replace(weights=None), mean[0], std[0]
     j = state.step  # 0-based index of the sample to generate (x_t = token at index j - 1)
     u = state.draws[jnp.minimum(j - 1, state.draws.shape[0] - 1)][None]  # (1 beam, R candidates, d)
     cand, ok, _, total = score_draws(
@@ -216,6 +228,7 @@ def _advance_stream(model, state: StreamState, cons: Constraints, observed, use_
     new = StreamState(
         cache=cache, pending=x, previous=token, score=total[0, best], step=j + 1, draws=state.draws,
         goal=state.goal, temperature=state.temperature, feasible=state.feasible & ok[0, best], beams=R,
+        kernel=state.kernel,
     )  # fmt: skip
     return new, norm.decode(x)
 
