@@ -5,7 +5,7 @@
     python benchmarks/decode.py --batch 1024     # also vmapped generate over many goals
 
 Rows: ``stream_step`` per setpoint through a ``StreamStepper`` (beam 1; beam 25 with 3 sphere
-obstacles), and beam 25 through plain ``stream_step(model, ...)``; ``generate``
+obstacles, also with ``donate_state=True``), and beam 25 through plain ``stream_step(model, ...)``; ``generate``
 per whole trajectory (T = 64; beam 1, 5, 25; obstacles with beams > 1); ``naive`` is a
 decoder that recomputes the whole prefix at every step (``train.evaluate.greedy_decode``),
 against the KV-cached mean path (``decode.mean_path``); ``batched`` is vmapped ``generate``
@@ -73,10 +73,11 @@ def main() -> None:
         rows.append(dict(name=name, ms=ms, **extra))
         print(f"{name:40s} {ms:10.3f} ms", flush=True)
 
-    stepper = StreamStepper(model)
+    stepper, donating = StreamStepper(model), StreamStepper(model, donate_state=True)
     for name, step, beams, cons in (
         ("stream_step beam 1", stepper, 1, plain),
         ("stream_step beam 25 + obstacles", stepper, 25, obstacles),
+        ("stream_step beam 25 + obstacles, state donated", donating, 25, obstacles),
         ("stream_step beam 25 + obstacles, model as argument", lambda st, c: stream_step(model, st, c), 25, obstacles),
     ):
         # a control loop: whole episodes of H - 2 setpoints, a fresh stream_init (not timed) after

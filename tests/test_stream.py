@@ -86,6 +86,28 @@ def test_stream_step_under_jit_and_the_stepper_equal_plain_stream_step(model):
         step(state, [gj.VelocityBounds(0.1, -0.1)])
 
 
+def test_a_stepper_that_donates_its_state_streams_the_same_setpoints(model):
+    """``donate_state=True`` updates the state in place: the same setpoints, the given state
+    consumed (deleted), a copy of it still usable; a non-bool is refused."""
+    m, data = model
+    start, goal = jnp.asarray(data.ee[4, 0]), jnp.asarray(data.ee[4, -1])
+    cons = Constraints.create(3, velocity=(-0.08, 0.08))
+    fresh = lambda: stream_init(m, start, goal, key=jax.random.key(5), beam_size=3, horizon=H)  # noqa: E731
+    keep, donate = gj.StreamStepper(m), gj.StreamStepper(m, donate_state=True)
+    kept, donated = fresh(), fresh()
+    spare = jax.tree.map(jnp.copy, donated)
+    for tick in range(H - 1):
+        kept, a = keep(kept, cons)
+        given = donated
+        donated, b = donate(donated, cons)
+        np.testing.assert_array_equal(a, b)
+        if tick == 0:
+            assert given.pending.is_deleted()
+    np.testing.assert_array_equal(donate(spare, cons)[1], keep(fresh(), cons)[1])
+    with pytest.raises(ValueError, match="donate_state"):
+        gj.StreamStepper(m, donate_state=1)
+
+
 def test_steps_past_the_end_return_the_goal_and_keep_the_state(model):
     m, data = model
     start, goal = jnp.asarray(data.ee[4, 0]), jnp.asarray(data.ee[4, -1])

@@ -318,11 +318,23 @@ def generate(
             raise ValueError(f"demo must have shape ({horizon}, {d}) (horizon, data_dim), got {jnp.shape(demo)}")
         if _is_concrete(demo) and not np.isfinite(np.asarray(demo)).all():
             raise ValueError("demo must be finite")
-    demo = jnp.zeros((horizon, d)) if demo is None else jnp.asarray(demo, jnp.float32)
+    demo = _no_demo(horizon, d) if demo is None else jnp.asarray(demo, jnp.float32)
     joint_range = _joint_range(model.robot, d) if model.space == "joint" and joint_limits else None
     kinematics = _robot_kinematics(model.robot) if model.space == "joint" else None
-    return _generate(model, start, goal, constraints, key, demo, jnp.float32(temperature), joint_range, kinematics,
+    return _generate(model, start, goal, constraints, key, demo, _scalar(temperature), joint_range, kinematics,
                      horizon=horizon, beams=beam_size, search=search, use_demo=use_demo)  # fmt: skip
+
+
+# Per call, a new device array cost 0.24-0.39 ms each on this CPU (a beam-1 generate ~3 ms):
+# the placeholder demo is made once per shape, and a concrete temperature passed as NumPy's.
+@functools.cache
+def _no_demo(horizon: int, d: int) -> Array:
+    with jax.ensure_compile_time_eval():  # a concrete array even if first called under a trace
+        return jnp.zeros((horizon, d), jnp.float32)
+
+
+def _scalar(value):
+    return jnp.float32(value) if isinstance(value, jax.core.Tracer) else np.float32(value)
 
 
 def _is_concrete(*values) -> bool:

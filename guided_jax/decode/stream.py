@@ -140,13 +140,20 @@ class StreamStepper:
     measured 1.6x per call on CPU), and a ``Constraints`` value is checked once, on its first
     call, and reused while the same object is passed (it is immutable). One compilation per
     stepper and constraint shape; the model must be concrete (not traced).
+
+    ``donate_state=True``: each call consumes the state it is given (its buffers are reused for
+    the new state, so the cache is updated in place rather than copied; ~12 % per tick on this
+    CPU, benchmarks/RESULTS.md, session 18). The old state is then deleted: keep a copy
+    (``jax.tree.map(jnp.copy, state)``) to replan from it. Off by default.
     """
 
-    def __init__(self, model: TrajectoryModel, *, joint_limits: bool = True):
+    def __init__(self, model: TrajectoryModel, *, joint_limits: bool = True, donate_state: bool = False):
         if any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves(model)):
             raise ValueError("StreamStepper needs a concrete model; under a trace call stream_step instead")
+        if not isinstance(donate_state, bool):
+            raise ValueError(f"donate_state must be True or False, got {donate_state!r}")
         self.model, self.joint_limits = model, joint_limits
-        self._step = jax.jit(functools.partial(_step, model))
+        self._step = jax.jit(functools.partial(_step, model), donate_argnums=(0,) if donate_state else ())
         self._kinematics = _robot_kinematics(model.robot) if model.space == "joint" else None
         self._checked: tuple[Constraints, int, Constraints] | None = None  # (given, horizon, prepared)
 
