@@ -453,3 +453,30 @@ def test_batched_obstacle_penalty_equals_the_per_point_penalty():
     assert (np.asarray(reference) > 0).any()
     batched = cons.obstacles.penalty(points, previous[:, None])  # (4, 5) at once, as beam search calls it
     np.testing.assert_allclose(batched, reference, rtol=1e-5, atol=1e-6)
+
+
+def test_a_generator_equals_generate(model):
+    """``Generator(model)`` (the model compiled in) gives generate's results, to the rounding that
+    folding the weights as constants changes: beam 1 with a demo, beam search with a sphere,
+    vmapped over goals; bad input raises the same errors (one program for both: the rest of
+    generate's paths are the same code)."""
+    m, data = model
+    start, goal = jnp.asarray(data.ee[2, 0]), jnp.asarray(data.ee[2, -1])
+    sphere = gj.SphereObstacles(jnp.array([[0.4, 0.0, 0.45]]), jnp.array([0.05]))
+    gen = gj.Generator(m)
+    key = jax.random.key(11)
+    for kwargs in (dict(demo=jnp.asarray(data.ee[2]), temperature=0.5), dict(constraints=[sphere], beam_size=3)):
+        kwargs = dict(kwargs, horizon=H)
+        ours, theirs = gen(start, goal, key=key, **kwargs), generate(m, start, goal, key=key, **kwargs)
+        for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(theirs), strict=True):
+            np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), rtol=1e-5, atol=1e-6)
+    goals = goal + 0.02 * jax.random.normal(jax.random.key(12), (3, 3))
+    batched = jax.vmap(lambda g: gen(start, g, key=key, horizon=H).trajectory)(goals)
+    for g, row in zip(goals, batched, strict=True):
+        np.testing.assert_allclose(row, generate(m, start, g, key=key, horizon=H).trajectory, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="beam_size"):
+        gen(start, goal, key=key, beam_size=0)
+    with pytest.raises(ValueError, match="start must be finite"):
+        gen(start.at[0].set(jnp.nan), goal, key=key)
+    with pytest.raises(ValueError, match="concrete model"):
+        jax.jit(lambda mm: gj.Generator(mm))(m)

@@ -13,7 +13,7 @@ from guided_jax.decode.constraints import (
     ViaPoint,
     ViaPoints,
 )
-from guided_jax.decode.generate import GenerateResult, Satisfaction, generate
+from guided_jax.decode.generate import GenerateResult, Generator, Satisfaction, generate
 from guided_jax.decode.stream import StreamState, StreamStepper, stream_init, stream_step
 from guided_jax.decode.truncated import standard_truncated_normal, truncated_normal, truncated_normal_mean
 
@@ -31,6 +31,7 @@ __all__ = [
     "VelocityBounds",
     "ViaPoint",
     "ViaPoints",
+    "Generator",
     "StreamStepper",
     "stream_init",
     "stream_step",

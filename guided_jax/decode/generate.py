@@ -252,12 +252,12 @@ def plain_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, 
 SEARCHES = ("beam", "cbs")
 
 
-@functools.partial(jax.jit, static_argnames=("horizon", "beams", "search", "use_demo"))
-@eqx.debug.assert_max_traces(max_traces=None)  # counts traces: eqx.debug.get_num_traces(_generate.__wrapped__)
-def _generate(model, start, goal, cons, key, demo, temperature, joint_range, kinematics, *, horizon: int, beams: int,
-              search: str, use_demo: bool) -> GenerateResult:  # fmt: skip
-    """The one compiled program behind :func:`generate` (one per model structure and static
-    arguments; new start, goal, constraint values and keys reuse it)."""
+STATIC = ("horizon", "beams", "search", "use_demo")
+
+
+def _generate_program(model, start, goal, cons, key, demo, temperature, joint_range, kinematics, *, horizon: int,
+                      beams: int, search: str, use_demo: bool) -> GenerateResult:  # fmt: skip
+    """What :func:`generate` compiles (:class:`Generator` too, with the model as constants)."""
     from guided_jax.decode.beam import beam_generate
     from guided_jax.decode.cbs import cbs_generate
 
@@ -267,6 +267,11 @@ def _generate(model, start, goal, cons, key, demo, temperature, joint_range, kin
     z = latent(model, start, goal, k_z, demo, horizon, use_demo)
     run = beam_generate if search == "beam" else cbs_generate
     return run(model, start, goal, cons, k_steps, z, temperature, kinematics, horizon, beams)
+
+
+# The one compiled program behind generate() (one per model structure and static arguments; new
+# start, goal, constraint values and keys reuse it). Traces counted: eqx.debug.get_num_traces(_generate.__wrapped__)
+_generate = jax.jit(eqx.debug.assert_max_traces(_generate_program, max_traces=None), static_argnames=STATIC)
 
 
 def generate(
@@ -297,6 +302,39 @@ def generate(
     the same shapes and static arguments. On a CPU with XLA on one thread, ``jax.lax.map``
     over problems ran beam search 1.46x faster than ``jax.vmap`` (benchmarks/RESULTS.md).
     """
+    args, static = _arguments(model, start, goal, constraints, key, demo, beam_size, search, temperature, horizon,
+                              joint_limits)  # fmt: skip
+    return _generate(model, *args, **static)
+
+
+class Generator:
+    """:func:`generate` for one model, for many calls from Python: ``gen = Generator(model)``,
+    then ``gen(start, goal, constraints, key=key, beam_size=25)`` with generate's arguments.
+
+    The same trajectories (to float32 rounding), faster per call: the model is compiled into the
+    program as constants, so a call does not flatten its ~170 arrays (on this CPU beam-1 calls
+    took 4.62 against generate()'s 6.57 ms median, beam 25 29.51 against 31.45: benchmarks/
+    RESULTS.md, session 18). Arguments
+    are checked as by ``generate``; ``jax.vmap`` over a call works as over ``generate``. One
+    compilation per generator, argument shapes and static arguments; the model must be concrete.
+    """
+
+    def __init__(self, model: TrajectoryModel):
+        if any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves(model)):
+            raise ValueError("Generator needs a concrete model; under a trace call generate instead")
+        self.model = model
+        self._program = jax.jit(functools.partial(_generate_program, model), static_argnames=STATIC)
+
+    def __call__(self, start, goal, constraints=None, *, key, demo=None, beam_size: int = 1, search: str = "beam",
+                 temperature: float = 1.0, horizon: int = 64, joint_limits: bool = True) -> GenerateResult:  # fmt: skip
+        args, static = _arguments(self.model, start, goal, constraints, key, demo, beam_size, search, temperature,
+                                  horizon, joint_limits)  # fmt: skip
+        return self._program(*args, **static)
+
+
+def _arguments(model, start, goal, constraints, key, demo, beam_size, search, temperature, horizon, joint_limits):
+    """:func:`generate`'s arguments checked and made ready for the compiled program: the
+    positional arrays after the model, and the static arguments."""
     d = model.config.data_dim
     if isinstance(beam_size, bool) or not isinstance(beam_size, int) or beam_size < 1:
         raise ValueError(f"beam_size must be a positive integer, got {beam_size!r}")
@@ -321,8 +359,8 @@ def generate(
     demo = _no_demo(horizon, d) if demo is None else jnp.asarray(demo, jnp.float32)
     joint_range = _joint_range(model.robot, d) if model.space == "joint" and joint_limits else None
     kinematics = _robot_kinematics(model.robot) if model.space == "joint" else None
-    return _generate(model, start, goal, constraints, key, demo, _scalar(temperature), joint_range, kinematics,
-                     horizon=horizon, beams=beam_size, search=search, use_demo=use_demo)  # fmt: skip
+    static = dict(horizon=horizon, beams=beam_size, search=search, use_demo=use_demo)
+    return (start, goal, constraints, key, demo, _scalar(temperature), joint_range, kinematics), static
 
 
 # Per call, a new device array cost 0.24-0.39 ms each on this CPU (a beam-1 generate ~3 ms):
