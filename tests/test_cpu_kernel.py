@@ -62,8 +62,8 @@ def _problem():
     return model, start, goal, items
 
 
-@pytest.mark.parametrize("search, beams", [("beam", 1), ("beam", 4), ("cbs", 4)])
-def test_kernel_generates_the_xla_trajectories(search, beams, monkeypatch):
+@pytest.mark.parametrize("search", ["beam", "cbs"])
+def test_kernel_generates_the_xla_trajectories(search, monkeypatch):
     """``generate`` with beams through the kernel (and the obstacle penalty and top-k through
     their calls) equals the XLA beam search (float32 rounding)."""
     model, start, goal, items = _problem()
@@ -72,7 +72,7 @@ def test_kernel_generates_the_xla_trajectories(search, beams, monkeypatch):
     cons = gj.Constraints.combine(3, items)
 
     def run():
-        return generate(model, start, goal, cons, key=jax.random.key(5), beam_size=beams, search=search, horizon=16)
+        return generate(model, start, goal, cons, key=jax.random.key(5), beam_size=4, search=search, horizon=16)
 
     generate = gj.generate
     results = []
@@ -213,10 +213,11 @@ def test_kernel_top_k_is_lax_top_k_bit_for_bit():
         cpu_kernel.top_k(x.astype(jnp.float16), 3)
 
 
-@pytest.mark.parametrize("beams", [1, 4])
-def test_streaming_through_the_kernel_equals_the_xla_stream(beams, monkeypatch):
+def test_streaming_through_the_kernel_equals_the_xla_stream(monkeypatch):
     """``stream_step`` decodes its one history by the compiled step (one beam) where the kernel
-    is on: the setpoints equal the XLA stream's (float32 rounding), measured positions included."""
+    is on: the setpoints equal the XLA stream's (float32 rounding), measured positions included.
+    (Beam 1 through the kernel against XLA ops: ``test_generate.py``'s width-one test.)"""
+    beams = 4
     model, start, goal, items = _problem()
     cons = gj.Constraints.combine(3, items)
     streams = []

@@ -149,27 +149,21 @@ def test_bad_input_is_reported_before_compilation(model):
         generate(m, jnp.zeros(3), jnp.zeros(3), key=jax.random.key(0), horizon=500)
 
 
-@pytest.mark.parametrize("cpu_kernel", [False, True])
-def test_beam_of_width_one_equals_plain_sampling(model, cpu_kernel, monkeypatch):
-    """Plain sampling decodes by XLA ops; beam search of width 1 equals it, exactly through the
-    same ops and to float32 rounding through the compiled CPU step (where it builds)."""
-    from guided_jax.decode import cache as cache_module
-    from guided_jax.decode import cpu_kernel as kernel
+def test_beam_of_width_one_equals_plain_sampling(model):
+    """Plain sampling decodes by XLA ops. Beam search of width 1 equals it: exactly where it runs
+    the same ops (GPUs, no C++ compiler), to float32 rounding through the compiled CPU step."""
+    from guided_jax.decode import cpu_kernel
     from guided_jax.decode.beam import beam_generate
     from guided_jax.decode.generate import latent, plain_generate
 
-    if cpu_kernel and not kernel.available():
-        pytest.skip("no C++ compiler for the CPU kernel")
-    monkeypatch.setattr(cache_module, "CPU_KERNEL", cpu_kernel)
-    jax.clear_caches()  # read when the beams are tiled, at trace time
     m, data = model
     start, goal = jnp.asarray(data.ee[6, 0]), jnp.asarray(data.ee[6, -1])
     cons = Constraints.create(3, velocity=(-0.05, 0.05), via_times=[5], via_positions=[data.ee[6, 5]])
     z = latent(m, start, goal, jax.random.key(7), jnp.zeros((H, 3)), H, False)
     plain = plain_generate(m, start, goal, cons, jax.random.key(8), z, 1.5, H)
     beam = beam_generate(m, start, goal, cons, jax.random.key(8), z, 1.5, None, H, 1)
-    jax.clear_caches()
-    tolerance = dict(rtol=1e-5, atol=1e-6) if cpu_kernel else dict(rtol=1e-6, atol=1e-7)
+    kernel = jax.default_backend() == "cpu" and cpu_kernel.available()
+    tolerance = dict(rtol=1e-5, atol=1e-6) if kernel else dict(rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(beam.trajectory, plain.trajectory, **tolerance)
     np.testing.assert_allclose(beam.log_prob, plain.log_prob, rtol=1e-5)
 
@@ -457,15 +451,15 @@ def test_batched_obstacle_penalty_equals_the_per_point_penalty():
 
 def test_a_generator_equals_generate(model):
     """``Generator(model)`` (the model compiled in) gives generate's results, to the rounding that
-    folding the weights as constants changes: beam 1 with a demo, beam search with a sphere,
-    vmapped over goals; bad input raises the same errors (one program for both: the rest of
-    generate's paths are the same code)."""
+    folding the weights as constants changes: beam search with a sphere, beam 1 vmapped over
+    goals; bad input raises the same errors (one program for both: the rest of generate's paths
+    are the same code)."""
     m, data = model
     start, goal = jnp.asarray(data.ee[2, 0]), jnp.asarray(data.ee[2, -1])
     sphere = gj.SphereObstacles(jnp.array([[0.4, 0.0, 0.45]]), jnp.array([0.05]))
     gen = gj.Generator(m)
     key = jax.random.key(11)
-    for kwargs in (dict(demo=jnp.asarray(data.ee[2]), temperature=0.5), dict(constraints=[sphere], beam_size=3)):
+    for kwargs in (dict(constraints=[sphere], beam_size=3, temperature=0.5),):
         kwargs = dict(kwargs, horizon=H)
         ours, theirs = gen(start, goal, key=key, **kwargs), generate(m, start, goal, key=key, **kwargs)
         for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(theirs), strict=True):

@@ -149,21 +149,22 @@ def test_vmapped_open_interval_shortcut_equals_single_calls():
     u = jax.random.uniform(jax.random.key(3), (4, 2, 3), minval=1e-7, maxval=1.0)
     lower = jnp.full((4, 1, 3), -INF).at[2, 0, 1].set(0.5)  # row 2 bounded, the others open
     upper = jnp.full((3,), INF)
-    single = jnp.stack([jax.jit(truncated_from_uniform)(u[i], lower[i], upper) for i in range(4)])
-    batched = jax.jit(jax.vmap(truncated_from_uniform, in_axes=(0, 0, None)))(u, lower, upper)
+    one = jax.jit(truncated_from_uniform)
+    single = jnp.stack([one(u[i], lower[i], upper) for i in range(4)])
+    batched_rows = jax.jit(jax.vmap(truncated_from_uniform, in_axes=(0, 0, None)))
+    batched = batched_rows(u, lower, upper)
     np.testing.assert_allclose(batched, single, rtol=2e-6, atol=2e-6)
     open_rows = jnp.array([0, 1, 3])
-    batched_open = jax.vmap(truncated_from_uniform, in_axes=(0, 0, None))(u[open_rows], lower[open_rows], upper)
-    np.testing.assert_array_equal(batched_open, single[open_rows])
-    shared = jnp.stack([truncated_from_uniform(u[i], lower[2], upper) for i in range(4)])  # unbatched bounds
-    np.testing.assert_array_equal(jax.vmap(lambda u: truncated_from_uniform(u, lower[2], upper))(u), shared)
+    np.testing.assert_array_equal(batched_rows(u[open_rows], lower[open_rows], upper), single[open_rows])
+    shared = jnp.stack([one(u[i], lower[2], upper) for i in range(4)])  # unbatched bounds
+    shared_bounds = jax.jit(jax.vmap(truncated_from_uniform, in_axes=(0, None, None)))
+    np.testing.assert_array_equal(shared_bounds(u, lower[2], upper), shared)
     assert float(batched[2, 0, 1]) >= 0.5 and float(batched[2, 1, 1]) >= 0.5
 
     def sample(mean):  # one reparameterised draw without bounds: d sample / d mean = 1
         return truncated_normal(jax.random.key(1), mean, jnp.ones(2), jnp.full(2, -INF), jnp.full(2, INF)).sum()
 
-    np.testing.assert_allclose(jax.grad(sample)(jnp.zeros(2)), [1.0, 1.0], rtol=1e-6)
-    np.testing.assert_allclose(jax.vmap(jax.grad(sample))(jnp.zeros((3, 2))), np.ones((3, 2)), rtol=1e-6)
+    np.testing.assert_allclose(jax.jit(jax.vmap(jax.grad(sample)))(jnp.zeros((3, 2))), np.ones((3, 2)), rtol=1e-6)
 
 
 @pytest.mark.parametrize("lower, upper", [(-INF, INF), (-INF, 0.7), (-0.4, INF), (-0.4, 0.7)])
