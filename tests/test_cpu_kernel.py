@@ -12,6 +12,7 @@ import guided_jax as gj
 from guided_jax.decode import beam as beam_module
 from guided_jax.decode import cache as cache_module
 from guided_jax.decode import cpu_kernel
+from guided_jax.decode import truncated as truncated_module
 from guided_jax.decode.cache import decode_beams, select_beams, tile_beams
 from guided_jax.decode.constraints import SEARCH_MARGIN, Spheres
 from guided_jax.model import init_model, tiny_config
@@ -64,8 +65,8 @@ def _problem():
 
 @pytest.mark.parametrize("search", ["beam", "cbs"])
 def test_kernel_generates_the_xla_trajectories(search, monkeypatch):
-    """``generate`` with beams through the kernel (and the obstacle penalty and top-k through
-    their calls) equals the XLA beam search (float32 rounding)."""
+    """``generate`` with beams through the kernel (and the obstacle penalty, top-k and normal
+    quantile through their calls) equals the XLA beam search (float32 rounding)."""
     model, start, goal, items = _problem()
     if search == "cbs":
         items.append(gj.ViaPoint(8, 0.5 * (start + goal), 0.01))
@@ -80,6 +81,7 @@ def test_kernel_generates_the_xla_trajectories(search, monkeypatch):
         monkeypatch.setattr(cache_module, "CPU_KERNEL", on)
         monkeypatch.setattr(beam_module, "CPU_PENALTY", on)
         monkeypatch.setattr(beam_module, "CPU_TOP_K", on)
+        monkeypatch.setattr(truncated_module, "CPU_NDTRI", on)
         jax.clear_caches()  # the layout is read when the program is traced
         results.append(run())
     jax.clear_caches()
@@ -211,6 +213,27 @@ def test_kernel_top_k_is_lax_top_k_bit_for_bit():
         cpu_kernel.top_k(x, 626)
     with pytest.raises(ValueError, match="float32"):
         cpu_kernel.top_k(x.astype(jnp.float16), 3)
+
+
+def test_kernel_ndtri_is_jax_ndtri():
+    """``cpu_kernel.ndtri`` agrees with ``jax.scipy.special.ndtri`` to a few float32 ulps over
+    the centre, both tails down to 1e-37 and the float32 uniforms next to 1, at the branch
+    points, gives ±inf at 0 and 1 and NaN outside [0, 1], keeps any shape, and vmaps; other
+    dtypes are refused. (Denormal p read as 0 here, -inf; XLA's gives 0 there.)"""
+    rng = np.random.default_rng(0)
+    p = np.concatenate([rng.uniform(size=20000), 10.0 ** rng.uniform(-37, 0, 20000),
+                        1 - 10.0 ** rng.uniform(-7.2, 0, 20000)]).astype(np.float32)  # fmt: skip
+    ours, theirs = np.asarray(jax.jit(cpu_kernel.ndtri)(p)), np.asarray(jax.scipy.special.ndtri(p))
+    np.testing.assert_allclose(ours, theirs, rtol=2e-6, atol=2e-6)
+    edges = np.array([0.0, 1.0, -0.1, 1.5, np.nan, 0.5, np.exp(-2), 1 - np.exp(-2)], np.float32)
+    got = np.asarray(cpu_kernel.ndtri(edges))
+    np.testing.assert_array_equal(got[:2], [-np.inf, np.inf])
+    assert np.isnan(got[2:5]).all() and got[5] == 0.0
+    np.testing.assert_allclose(got[6:], jax.scipy.special.ndtri(edges[6:]), rtol=1e-6)
+    grid = jnp.asarray(p[:600].reshape(2, 3, 100))
+    np.testing.assert_allclose(jax.vmap(cpu_kernel.ndtri)(grid), jax.scipy.special.ndtri(grid), rtol=2e-6, atol=2e-6)
+    with pytest.raises(ValueError, match="float32"):
+        cpu_kernel.ndtri(jnp.zeros(3, jnp.float16))
 
 
 def test_streaming_through_the_kernel_equals_the_xla_stream(monkeypatch):

@@ -122,15 +122,17 @@ def test_sampling_stays_differentiable_also_under_vmap():
 
 
 def test_open_intervals_draw_ndtri_directly_and_agree_with_the_log_space_path():
-    """Where every interval is open the quantile is ndtri(u) itself; one bounded interval in
-    the array sends all of it through the log-space path, which agrees to float32 rounding."""
+    """Where every interval is open the quantile is ndtri(u) itself (the compiled CPU call's
+    where it is on: jax's to float32 rounding); one bounded interval in the array sends all of
+    it through the log-space path, which agrees to float32 rounding."""
     from jax.scipy.special import ndtri
 
-    from guided_jax.decode.truncated import _log_p, _quantile, truncated_from_uniform
+    from guided_jax.decode.truncated import _log_p, _ndtri, _quantile, truncated_from_uniform
 
     u = jnp.asarray(np.concatenate([np.geomspace(1e-7, 0.5, 200), 1.0 - np.geomspace(0.5, 6e-8, 200)]), jnp.float32)
     open_ = jax.jit(truncated_from_uniform)(u, jnp.full_like(u, -INF), jnp.full_like(u, INF))
-    np.testing.assert_array_equal(open_, jax.jit(ndtri)(u))
+    np.testing.assert_array_equal(open_, jax.jit(_ndtri)(u))
+    np.testing.assert_allclose(open_, jax.jit(ndtri)(u), rtol=2e-6, atol=2e-6)
     log_space = jax.jit(lambda u: _quantile(_log_p(u, -INF, 0.0)))(u)
     np.testing.assert_allclose(open_, log_space, rtol=2e-6, atol=2e-6)
     lower, upper = jnp.full_like(u, -INF).at[0].set(-10.0), jnp.full_like(u, INF)  # one bound far in a tail

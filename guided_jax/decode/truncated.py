@@ -23,6 +23,23 @@ from jaxtyping import Array, Bool, Float, PRNGKeyArray
 from guided_jax.decode import threefry
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+
+# The normal quantile as one compiled CPU call (``cpu_kernel.ndtri``: jax's ndtri to a few
+# float32 ulps, vectorised) rather than XLA's fusion of its three branches. False: off; True: on
+# (an error where the kernel cannot be built); None (the default): on CPUs where it builds.
+# Read when a program is traced.
+CPU_NDTRI: bool | None = None
+
+
+def _ndtri(p):
+    """``ndtri(p)``, by the compiled CPU call where ``CPU_NDTRI`` says so."""
+    from guided_jax.decode import cpu_kernel
+
+    if cpu_kernel.switched_on(CPU_NDTRI, "CPU_NDTRI"):
+        return cpu_kernel.ndtri(p)
+    return ndtri(p)
+
+
 _NEWTON_STEPS = 6
 _DEEP_TAIL = -30.0  # log_p below which ndtri(exp(log_p)) loses accuracy: Newton from an asymptotic start
 
@@ -63,7 +80,7 @@ def _quantile_jvp(primals, tangents):
 
 @jax.custom_batching.custom_vmap
 def _quantile_any_tail(log_p):
-    direct = ndtri(jnp.exp(jnp.maximum(log_p, _DEEP_TAIL)))
+    direct = _ndtri(jnp.exp(jnp.maximum(log_p, _DEEP_TAIL)))
     tail = log_p <= _DEEP_TAIL
     newton = lambda x: jnp.where(tail, _tail_quantile(jnp.minimum(log_p, _DEEP_TAIL)), x)  # noqa: E731
     return jax.lax.cond(tail.any(), newton, lambda x: x, direct)
@@ -136,7 +153,7 @@ def _interval_quantile_jvp(primals, tangents):
 def _interval_quantile_any(u, log_a, log_b):
     shape = jnp.broadcast_shapes(jnp.shape(u), jnp.shape(log_a), jnp.shape(log_b))
     is_open = jnp.all(log_a == -jnp.inf) & jnp.all(log_b == 0.0)
-    open_ = lambda: jnp.broadcast_to(ndtri(u), shape)  # noqa: E731
+    open_ = lambda: jnp.broadcast_to(_ndtri(u), shape)  # noqa: E731
     general = lambda: jnp.broadcast_to(_quantile(_log_p(u, log_a, log_b)), shape)  # noqa: E731
     return jax.lax.cond(is_open, open_, general)
 

@@ -1,11 +1,12 @@
-"""The beam-search decoder step, the candidates' obstacle penalty and the selection's top-k, as
-compiled CPU calls (XLA FFI custom calls).
+"""The beam-search decoder step, the candidates' obstacle penalty, the selection's top-k and the
+normal quantile of their draws, as compiled CPU calls (XLA FFI custom calls).
 
 XLA CPU runs a KV-cached beam step of the decoder as ~170 small ops of ~1 µs each (benchmarks/
 RESULTS.md, session 10); ``beam_step.cc`` does the same step in one call (:func:`beam_step`, its
 beams split over XLA's intra-op threads: ``THREADS``), ``swept_penalty.cc`` the swept-step
-sphere penalty of every candidate in another (:func:`swept_penalty`), and ``top_k.cc`` what
-``lax.top_k`` computes (:func:`top_k`); all include ``ffi_common.h``. The library is compiled
+sphere penalty of every candidate in another (:func:`swept_penalty`), ``top_k.cc`` what
+``lax.top_k`` computes (:func:`top_k`) and ``ndtri.cc`` what ``jax.scipy.special.ndtri`` does
+(:func:`ndtri`); all include ``ffi_common.h``. The library is compiled
 on first use with the machine's C++ compiler against the installed jaxlib's FFI headers,
 cached in ``$GUIDED_JAX_CACHE`` (default ``~/.cache/guided_jax``) under a name that hashes the
 sources, jaxlib version, compiler and CPU flags, and registered with XLA. Where no compiler is
@@ -30,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-SOURCES = tuple(Path(__file__).with_name(name) for name in ("beam_step.cc", "swept_penalty.cc", "top_k.cc"))
+SOURCES = tuple(Path(__file__).with_name(name) for name in ("beam_step.cc", "swept_penalty.cc", "top_k.cc", "ndtri.cc"))
 HEADERS = (Path(__file__).with_name("ffi_common.h"),)
 
 
@@ -50,6 +51,7 @@ THREADS = _threads_from_environment()
 TARGET = "guided_jax_beam_step"
 PENALTY_TARGET = "guided_jax_swept_penalty"
 TOP_K_TARGET = "guided_jax_top_k"
+NDTRI_TARGET = "guided_jax_ndtri"
 # -fno-trapping-math lets the compiler vectorise min/max and floor (the exp); no reassociation
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-w", "-fno-trapping-math", "-fno-math-errno")
 if platform.machine().lower() in ("x86_64", "amd64"):
@@ -114,6 +116,7 @@ def available() -> bool:
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(library.GuidedJaxBeamStep), platform="cpu")
         jax.ffi.register_ffi_target(PENALTY_TARGET, jax.ffi.pycapsule(library.GuidedJaxSweptPenalty), platform="cpu")
         jax.ffi.register_ffi_target(TOP_K_TARGET, jax.ffi.pycapsule(library.GuidedJaxTopK), platform="cpu")
+        jax.ffi.register_ffi_target(NDTRI_TARGET, jax.ffi.pycapsule(library.GuidedJaxNdtri), platform="cpu")
     except (OSError, RuntimeError, AttributeError) as error:
         warnings.warn(f"the CPU beam-step kernel is unavailable ({error}); beam decoding runs as XLA ops", stacklevel=2)
         return False
@@ -210,3 +213,15 @@ def top_k(values, k: int) -> tuple[jax.Array, jax.Array]:
     results = (jax.ShapeDtypeStruct(shape, jnp.float32), jax.ShapeDtypeStruct(shape, jnp.int32))
     call = jax.ffi.ffi_call(TOP_K_TARGET, results, vmap_method="broadcast_all")
     return call(values, k=np.int64(k))
+
+
+def ndtri(p) -> jax.Array:
+    """``jax.scipy.special.ndtri(p)`` for float32 ``p`` of any shape (elementwise), as one call:
+    the same rational approximation, to a few float32 ulps of jax's (its log differs)."""
+    if not available():
+        raise RuntimeError("the CPU beam-step kernel is unavailable (see the warning)")
+    p = jnp.asarray(p)
+    if p.dtype != jnp.float32:
+        raise ValueError(f"ndtri: float32 p expected, got {p.dtype}")
+    call = jax.ffi.ffi_call(NDTRI_TARGET, jax.ShapeDtypeStruct(p.shape, jnp.float32), vmap_method="broadcast_all")
+    return call(p)

@@ -205,12 +205,15 @@ Weights read_weights(const Dims& m, const float* packed) {
 }
 
 struct Scratch {
-  std::vector<float> features, velocity, h, x, q, kv, mixed, out, hidden, head, scores;
+  std::vector<float> features, velocity, h, x, q, kv, mixed, out, hidden, head, scores, latent_values;
+  std::vector<const float*> row_pointers;
   void reserve(const Dims& m) {
     const int64_t B = m.beams, D = m.dim;
     features.resize(B * m.features), velocity.resize(B * m.data_dim), h.resize(B * D), x.resize(B * D), q.resize(B * D), kv.resize(B * 2 * D);
     mixed.resize(B * D), out.resize(B * D), hidden.resize(B * std::max(m.hidden, D)), head.resize(B * 2 * m.data_dim);
     scores.resize(B * (std::max(m.capacity, m.latents) + 8) * m.heads);
+    latent_values.resize(m.dim * m.latents);
+    row_pointers.resize(2 * m.capacity);
   }
 };
 
@@ -252,35 +255,76 @@ void softmax_rows(float* sc, int64_t n, int64_t H, float* totals) {
   }
 }
 
-// sum_i a[i] * b[i] over [0, n), by 8 partial sums of fmas.
-GUIDED_JAX_INLINE float dot8(const float* a, const float* b, int64_t n) {
-  float part[8] = {0, 0, 0, 0, 0, 0, 0, 0};
-  int64_t i = 0;
-  for (; i + 8 <= n; i += 8)
-    for (int j = 0; j < 8; ++j) part[j] = std::fma(a[i + j], b[i + j], part[j]);
-  float total = 0.0f;
-  for (; i < n; ++i) total = std::fma(a[i], b[i], total);
-  return total + ((part[0] + part[4]) + (part[1] + part[5])) + ((part[2] + part[6]) + (part[3] + part[7]));
+// Row r's scores onto the K latents of head h, 16 latents at a time in W-lane accumulators (the
+// dense_tile pattern: the compiler keeps them in vector registers): row[k] = sum_i q[i] key[i, k].
+template <int W>
+GUIDED_JAX_INLINE void latent_scores_tile(const float* q, const float* keys, int64_t dh, int64_t K, int64_t k0,
+                                          float scale, float* row) {
+  float acc[W];
+  for (int t = 0; t < W; ++t) acc[t] = 0.0f;
+  for (int64_t i = 0; i < dh; ++i) {
+    const float qi = q[i] * scale;
+    const float* key = keys + i * K + k0;
+    for (int t = 0; t < W; ++t) acc[t] = std::fma(qi, key[t], acc[t]);
+  }
+  for (int t = 0; t < W; ++t) row[k0 + t] = acc[t];
 }
 
-// One query's cross-attention onto K precomputed keys and values (H, dh, K) (latent index
-// last: each product runs along K in vector lanes), into mixed (H dh); sc: H K scratch.
-void attend_latents(const float* q, const float* keys, const float* values, int64_t H, int64_t dh, int64_t K,
-                    float scale, float* sc, float* mixed) {
-  float totals[256];  // H <= 256 (checked)
-  for (int64_t hd = 0; hd < H; ++hd) {
-    float* row = sc + hd * K;
-    for (int64_t k = 0; k < K; ++k) row[k] = 0.0f;
-    for (int64_t i = 0; i < dh; ++i) {
-      const float qi = q[hd * dh + i] * scale;
-      const float* key = keys + (hd * dh + i) * K;
-      for (int64_t k = 0; k < K; ++k) row[k] = std::fma(qi, key[k], row[k]);
-    }
+// out (DH) = inv * sum_k p[k] values_t[k, :] (values_t (K, DH)), by two accumulators (even and
+// odd k) of DH lanes: a chain of K fmas per lane was latency-bound.
+template <int DH>
+GUIDED_JAX_INLINE void mix_latents(const float* p, const float* values_t, int64_t K, float inv, float* out) {
+  float even[DH], odd[DH];
+  for (int i = 0; i < DH; ++i) even[i] = odd[i] = 0.0f;
+  int64_t k = 0;
+  for (; k + 2 <= K; k += 2) {
+    for (int i = 0; i < DH; ++i) even[i] = std::fma(p[k], values_t[k * DH + i], even[i]);
+    for (int i = 0; i < DH; ++i) odd[i] = std::fma(p[k + 1], values_t[(k + 1) * DH + i], odd[i]);
   }
-  softmax_rows(sc, K, H, totals);
-  for (int64_t hd = 0; hd < H; ++hd) {
-    const float inv = 1.0f / totals[hd];
-    for (int64_t i = 0; i < dh; ++i) mixed[hd * dh + i] = dot8(sc + hd * K, values + (hd * dh + i) * K, K) * inv;
+  for (; k < K; ++k)
+    for (int i = 0; i < DH; ++i) even[i] = std::fma(p[k], values_t[k * DH + i], even[i]);
+  for (int i = 0; i < DH; ++i) out[i] = (even[i] + odd[i]) * inv;
+}
+
+void mix_latents_any(const float* p, const float* values_t, int64_t K, int64_t dh, float inv, float* out) {
+  for (int64_t i = 0; i < dh; ++i) out[i] = 0.0f;
+  for (int64_t k = 0; k < K; ++k)
+    for (int64_t i = 0; i < dh; ++i) out[i] = std::fma(p[k], values_t[k * dh + i], out[i]);
+  for (int64_t i = 0; i < dh; ++i) out[i] *= inv;
+}
+
+// values (H, dh, K) -> values_t (H, K, dh): the latent index outermost, for mix_latents.
+void transpose_latent_values(const float* values, int64_t H, int64_t dh, int64_t K, float* values_t) {
+  for (int64_t hd = 0; hd < H; ++hd)
+    for (int64_t i = 0; i < dh; ++i)
+      for (int64_t k = 0; k < K; ++k) values_t[(hd * K + k) * dh + i] = values[(hd * dh + i) * K + k];
+}
+
+// The cross-attention of n queries q (n, H dh) onto K precomputed keys (H, dh, K) (latent index
+// last: the scores run along K in vector lanes) and values, given transposed (H, K, dh), into
+// mixed (n, H dh); sc: H K scratch.
+void attend_latents(const float* q, int64_t n, const float* keys, const float* values_t, int64_t H, int64_t dh,
+                    int64_t K, float scale, float* sc, float* mixed) {
+  float totals[256];  // H <= 256 (checked)
+  const int64_t D = H * dh;
+  for (int64_t r = 0; r < n; ++r) {
+    const float* qr = q + r * D;
+    for (int64_t hd = 0; hd < H; ++hd) {
+      float* row = sc + hd * K;
+      int64_t k0 = 0;
+      for (; k0 + 16 <= K; k0 += 16) latent_scores_tile<16>(qr + hd * dh, keys + hd * dh * K, dh, K, k0, scale, row);
+      for (; k0 < K; ++k0) latent_scores_tile<1>(qr + hd * dh, keys + hd * dh * K, dh, K, k0, scale, row);
+    }
+    softmax_rows(sc, K, H, totals);
+    for (int64_t hd = 0; hd < H; ++hd) {
+      const float *p = sc + hd * K, *vt = values_t + hd * K * dh;
+      float* out = mixed + r * D + hd * dh;
+      const float inv = 1.0f / totals[hd];
+      if (dh == 8) mix_latents<8>(p, vt, K, inv, out);
+      else if (dh == 16) mix_latents<16>(p, vt, K, inv, out);
+      else if (dh == 32) mix_latents<32>(p, vt, K, inv, out);
+      else mix_latents_any(p, vt, K, dh, inv, out);
+    }
   }
 }
 
@@ -295,6 +339,7 @@ struct Attention {
   const float* cache;
   const int32_t* rows;
   int64_t first, count;
+  const float** row_pointers;  // scratch of 2 S: one beam's key and value rows, looked up once
   const float* key(int64_t b, int64_t t, const float* own) const {
     return t == p ? own + b * 2 * H * dh : cache + t * stride + rows[(first + b) * S + t] * H * dh;
   }
@@ -320,11 +365,15 @@ template <int H, int CH>
 void attend_beam_avx2(const Attention& a, int64_t b, const float* q, const float* own, float* sc, float* mixed) {
   constexpr int DH = 8 * CH;
   const int64_t n = a.p + 1, width = (n + 7) / 8 * 8;
+  // the rows' addresses first: computed in the loops below, their multiplies and table loads
+  // were a chain ahead of every load of a row (the value loop ran at a fraction of its fma rate)
+  const float **keys = a.row_pointers, **values = a.row_pointers + n;
+  for (int64_t t = 0; t < n; ++t) keys[t] = a.key(b, t, own), values[t] = a.value(b, t, own);
   __m256 query[H * CH];
   for (int c = 0; c < H * CH; ++c) query[c] = _mm256_loadu_ps(q + 8 * c);
   for (int64_t t0 = 0; t0 < n; t0 += 8) {
     const float* rows[8];
-    for (int j = 0; j < 8; ++j) rows[j] = a.key(b, std::min(t0 + j, n - 1), own);  // past n: repeated, unused
+    for (int j = 0; j < 8; ++j) rows[j] = keys[std::min(t0 + j, n - 1)];  // past n: repeated, unused
     for (int h = 0; h < H; ++h) {
       __m256 products[8];
       for (int j = 0; j < 8; ++j) {
@@ -348,22 +397,28 @@ void attend_beam_avx2(const Attention& a, int64_t b, const float* q, const float
     for (int64_t t = 0; t < n; ++t) row[t] = fast_exp(row[t] - best);
     inv[h] = 1.0f / sum8(row, n);
   }
-  __m256 acc[H * CH];
+  // the weighted values, even and odd positions in two sets of accumulators (two fma chains)
+  __m256 acc[2][H * CH];
 #pragma GCC unroll 16
-  for (int c = 0; c < H * CH; ++c) acc[c] = _mm256_setzero_ps();
-  for (int64_t t = 0; t < n; ++t) {
-    const float* v = a.value(b, t, own);
+  for (int c = 0; c < H * CH; ++c) acc[0][c] = acc[1][c] = _mm256_setzero_ps();
+  const auto add_position = [&](__m256* into, int64_t t) {
+    const float* v = values[t];
 #pragma GCC unroll 16
     for (int h = 0; h < H; ++h) {
       const __m256 w = _mm256_broadcast_ss(sc + h * width + t);
 #pragma GCC unroll 16
-      for (int c = 0; c < CH; ++c) acc[h * CH + c] = _mm256_fmadd_ps(w, _mm256_loadu_ps(v + h * DH + 8 * c), acc[h * CH + c]);
+      for (int c = 0; c < CH; ++c) into[h * CH + c] = _mm256_fmadd_ps(w, _mm256_loadu_ps(v + h * DH + 8 * c), into[h * CH + c]);
     }
-  }
+  };
+  int64_t t = 0;
+  for (; t + 2 <= n; t += 2) add_position(acc[0], t), add_position(acc[1], t + 1);
+  if (t < n) add_position(acc[0], t);
 #pragma GCC unroll 16
   for (int h = 0; h < H; ++h)
 #pragma GCC unroll 16
-    for (int c = 0; c < CH; ++c) _mm256_storeu_ps(mixed + h * DH + 8 * c, _mm256_mul_ps(acc[h * CH + c], _mm256_set1_ps(inv[h])));
+    for (int c = 0; c < CH; ++c)
+      _mm256_storeu_ps(mixed + h * DH + 8 * c,
+                       _mm256_mul_ps(_mm256_add_ps(acc[0][h * CH + c], acc[1][h * CH + c]), _mm256_set1_ps(inv[h])));
 }
 
 template <int H, int CH>
@@ -474,7 +529,8 @@ void beam_step(const Dims& m, const Weights& w, const float* token, const float*
       std::memcpy(new_kv + ((l * 2 + 1) * B + first + r) * D, s.kv.data() + r * 2 * D + D, D * sizeof(float));
     }
     for (int64_t i = 0; i < n * D; ++i) s.q[i] *= scale;
-    const Attention attention{B, H, dh, S, p, row_stride, cache + l * 2 * B * D, ancestors_out, first, n};
+    const Attention attention{B, H, dh, S, p, row_stride, cache + l * 2 * B * D, ancestors_out, first, n,
+                              s.row_pointers.data()};
     attend_layer(attention, s.q.data(), s.kv.data(), s.scores.data(), s.mixed.data());
     dense(s.mixed.data(), n, D, sa.w_out, sa.b_out, D, s.out.data());
     residual(m, sa, h, s.out.data(), n);
@@ -485,11 +541,10 @@ void beam_step(const Dims& m, const Weights& w, const float* token, const float*
     } else {
       const int64_t K = m.latents;
       const float* ck = context_keys + l * D * K;  // (H, dh, K)
-      const float* cv = context_values + l * D * K;
+      transpose_latent_values(context_values + l * D * K, H, dh, K, s.latent_values.data());
       const float* xc = block_input(m, ca, h, s.x.data(), n);
       dense(xc, n, D, ca.w_in, ca.b_in, D, s.q.data());
-      for (int64_t r = 0; r < n; ++r)
-        attend_latents(s.q.data() + r * D, ck, cv, H, dh, K, scale, s.scores.data(), s.mixed.data() + r * D);
+      attend_latents(s.q.data(), n, ck, s.latent_values.data(), H, dh, K, scale, s.scores.data(), s.mixed.data());
       dense(s.mixed.data(), n, D, ca.w_out, ca.b_out, D, s.out.data());
     }
     residual(m, ca, h, s.out.data(), n);
