@@ -4,6 +4,7 @@ interleaved in one process.
     python benchmarks/ab_flag.py guided_jax.decode.cache CPU_KERNEL --width 64
     python benchmarks/ab_flag.py guided_jax.decode.cpu_kernel THREADS --values 1 0
     taskset -c 1 python benchmarks/ab_flag.py guided_jax.decode.cache ANCESTRY_CACHE --calls 60
+    python benchmarks/ab_flag.py guided_jax.decode.truncated CPU_NDTRI --stream --donate --calls 20
     git worktree add /tmp/base HEAD && python benchmarks/ab_flag.py guided_jax.decode.cpu_kernel TARGET \
         --baseline-kernel /tmp/base --values "'guided_jax_beam_step_baseline'" "'guided_jax_beam_step'"
 
@@ -43,6 +44,7 @@ def main() -> None:
     parser.add_argument("--calls", type=int, default=60, help="calls of each program")
     parser.add_argument("--baseline-kernel", metavar="DIR",
                         help="register the CPU kernels built from DIR's sources as TARGET + '_baseline'")  # fmt: skip
+    parser.add_argument("--donate", action="store_true", help="with --stream: StreamStepper(donate_state=True)")
     parser.add_argument("--stream", action="store_true",
                         help="time StreamStepper ticks (--calls episodes of each), not generate")  # fmt: skip
     args = parser.parse_args()
@@ -119,6 +121,10 @@ class _Compiled:
         return self.compiled(*args)
 
 
+def _copy(state):
+    return jax.block_until_ready(jax.tree.map(lambda a: a.copy() if isinstance(a, jax.Array) else a, state))
+
+
 def stream_ab(module, args, values, model, start, goal, cons, horizon: int = 64) -> None:
     """StreamStepper ticks at ``--beams`` with the switch at each value: whole episodes of
     horizon - 2 setpoints, each from the same (untimed) ``stream_init`` state, ticks of A and B interleaved."""
@@ -127,14 +133,14 @@ def stream_ab(module, args, values, model, start, goal, cons, horizon: int = 64)
     for value in values:
         setattr(module, args.flag, value)
         jax.clear_caches()
-        steppers[value] = StreamStepper(model)
+        steppers[value] = StreamStepper(model, donate_state=args.donate)
         steppers[value]._step = _Compiled(steppers[value]._step)
         first[value] = fresh()  # made with this value too (the switch may change the state's layout)
-        jax.block_until_ready(steppers[value](first[value], cons))  # compiled with this value
+        jax.block_until_ready(steppers[value](_copy(first[value]), cons))  # compiled with this value
     setpoints = {v: [] for v in values}
     times = {v: [] for v in values}
     for episode in range(args.calls):
-        states = dict(first)  # each episode from the same first state (steps return new states)
+        states = {v: _copy(s) for v, s in first.items()}  # each episode from the same first state
         for _ in range(horizon - 2):
             for value in values if episode % 2 else values[::-1]:
                 started = time.perf_counter()

@@ -5,7 +5,8 @@
     python benchmarks/profile_ops.py decode --batch 1024 --out benchmarks/out/prof_decode
 
 ``train``: the optimisation step of ``benchmarks/train.py`` (ours or the eqx reference);
-``stream``: one ``StreamStepper`` tick (``--beams`` candidates, 3 spheres, ``--width``);
+``stream``: one ``StreamStepper`` tick (``--beams`` candidates, 3 spheres, ``--width``,
+``--donate``: the state donated);
 ``decode``: beam-25 ``generate`` with 3 spheres vmapped over ``--batch`` goals (0: one problem,
 no vmap; compact config, ``--width``). The step runs ``--steps`` times under ``jax.profiler.trace``; every trace event
 that names an HLO op (GPU kernels on a GPU, thunks on a CPU) is summed per op. Writes
@@ -74,7 +75,7 @@ def stream_call(args):
     from guided_jax.decode import StreamStepper, stream_init
 
     model, start, goal, cons = decode_problem(width=args.width)
-    stepper = StreamStepper(model)
+    stepper = StreamStepper(model, donate_state=args.donate)
     fresh = lambda: stream_init(model, start, goal, key=jax.random.key(1), beam_size=args.beams)  # noqa: E731
     holder = {"state": fresh(), "ticks": 0}
 
@@ -130,6 +131,7 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--width", type=int, default=32)
     parser.add_argument("--beams", type=int, default=25)
+    parser.add_argument("--donate", action="store_true", help="stream: StreamStepper(donate_state=True)")
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--top", type=int, default=40)
     add_attention_options(parser)

@@ -256,8 +256,14 @@ def beam_generate(
     tile = lambda a: jnp.broadcast_to(a, (S, *jnp.shape(a)))  # noqa: E731
     cache, mean, std = tile_beams(cache, S, decoder), tile(mean), tile(std)
     x_t = x_prev = tile(s)
-    score, logp = jnp.zeros(S), jnp.zeros(S)
-    body = jnp.zeros((S, horizon - 2, s.shape[0]))
+    # all beams start equal: only beam 0's candidates may continue from the first step (the
+    # others' scores NEG keep theirs out of the top S; a mask per step was one more op per step)
+    score, logp = jnp.zeros(S).at[1:].set(NEG), jnp.zeros(S)
+    # with an ancestor table in the cache, each step's samples are written in place, (n, S, d), and
+    # the best beam's lineage read from the table at the end; otherwise each beam's own (S, n, d)
+    # history, gathered from its parent every step
+    lineage = cache.ancestors is not None
+    body = jnp.zeros((horizon - 2, S, s.shape[0]) if lineage else (S, horizon - 2, s.shape[0]))
     feasible = jnp.ones(S, bool)
 
     def predictive(mean, std, x_t, x_prev, j):
@@ -270,12 +276,10 @@ def beam_generate(
         cand, cand_ok, cand_logp, total = score_predictive(
             u, pred, mean, std, x_t, score, j, cons, norm, kinematics, goal=g, horizon=horizon
         )  # (S, S, d), (S, S), (S, S), (S, S)
-        first = (j == 1) & (jnp.arange(S) > 0)  # all beams start equal: only beam 0 proposes
-        total = jnp.where(first[:, None], NEG, total).reshape(-1)
-        top_score, index = top_k(total, S)
+        top_score, index = top_k(total.reshape(-1), S)
         parent = index // S
         x = cand.reshape(-1, cand.shape[-1])[index]
-        body = body[parent].at[:, j - 1].set(x)
+        body = body.at[j - 1].set(x) if lineage else body[parent].at[:, j - 1].set(x)
         logp = logp[parent] + cand_logp.reshape(-1)[index]
         feasible = feasible[parent] & cand_ok.reshape(-1)[index]
         cache, mean, std = decode_beams(decoder, cache, x, parent)  # the parents' caches gathered in
@@ -286,8 +290,12 @@ def beam_generate(
     steps = jnp.arange(1, horizon - 1)
     draws = jax.vmap(lambda k: step_draws(k, S, S, s.shape[0]))(jax.random.split(key, horizon - 2))
     state = (cache, mean, std, x_t, x_prev, predictive(mean, std, x_t, x_prev, 1), score, logp, body, feasible)
-    (*_, score, logp, body, feasible), _ = jax.lax.scan(step, state, (steps, draws))
+    (cache, *_, score, logp, body, feasible), _ = jax.lax.scan(step, state, (steps, draws))
     best = jnp.argmax(score)
-    traj = norm.decode(jnp.concatenate([s[None], body[best], g[None]]))
+    if lineage:  # sample j (1 .. horizon - 2) is the token at cache position j + 1
+        body = body[jnp.arange(horizon - 2), cache.ancestors[best, 2:horizon]]
+    else:
+        body = body[best]
+    traj = norm.decode(jnp.concatenate([s[None], body, g[None]]))
     sat = _satisfaction(traj, cons, kinematics)._replace(feasible=feasible[best])
     return GenerateResult(traj, logp[best] - (horizon - 2) * jnp.log(norm.scale).sum(), sat)
