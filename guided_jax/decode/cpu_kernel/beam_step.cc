@@ -358,6 +358,24 @@ GUIDED_JAX_INLINE __m256 lane_sums(const __m256* a) {
   return _mm256_add_ps(_mm256_permute2f128_ps(u0, u1, 0x20), _mm256_permute2f128_ps(u0, u1, 0x31));
 }
 
+#ifdef __AVX512F__
+// Eight vectors p[j] of two heads' products, lanes [A | B] of 8 each -> the sums of each head's
+// 8 lanes for j = 0..7: lanes [A's sums for j = 0..7 | B's].
+GUIDED_JAX_INLINE __m512 pair_lane_sums(const __m512* p) {
+  __m512 x[4];  // per 128-bit lane: [p2i(e0+e2), p2i+1(e0+e2), p2i(e1+e3), p2i+1(e1+e3)]
+  for (int i = 0; i < 4; ++i)
+    x[i] = _mm512_add_ps(_mm512_unpacklo_ps(p[2 * i], p[2 * i + 1]), _mm512_unpackhi_ps(p[2 * i], p[2 * i + 1]));
+  const auto pairs = [](__m512 a, __m512 b) {  // per 128-bit lane: the four lanes' sums of p0..3 (or p4..7)
+    const __m512d da = _mm512_castps_pd(a), db = _mm512_castps_pd(b);
+    return _mm512_add_ps(_mm512_castpd_ps(_mm512_unpacklo_pd(da, db)), _mm512_castpd_ps(_mm512_unpackhi_pd(da, db)));
+  };
+  const __m512 low = pairs(x[0], x[1]), high = pairs(x[2], x[3]);  // 128-bit lanes: A, A, B, B halves
+  const __m512 sums = _mm512_add_ps(_mm512_shuffle_f32x4(low, high, _MM_SHUFFLE(2, 0, 2, 0)),
+                                    _mm512_shuffle_f32x4(low, high, _MM_SHUFFLE(3, 1, 3, 1)));  // A0-3 B0-3 A4-7 B4-7
+  return _mm512_shuffle_f32x4(sums, sums, _MM_SHUFFLE(3, 1, 2, 0));
+}
+#endif
+
 // One beam's attention, H heads of 8 CH lanes, by AVX2: the scores of 8 positions of a head at a
 // time (their products, then one transposing sum), the softmax along positions, and the mixed
 // values accumulated in H CH vector registers. sc: H rows of n rounded up to 8.
@@ -369,19 +387,38 @@ void attend_beam_avx2(const Attention& a, int64_t b, const float* q, const float
   // were a chain ahead of every load of a row (the value loop ran at a fraction of its fma rate)
   const float **keys = a.row_pointers, **values = a.row_pointers + n;
   for (int64_t t = 0; t < n; ++t) keys[t] = a.key(b, t, own), values[t] = a.value(b, t, own);
-  __m256 query[H * CH];
-  for (int c = 0; c < H * CH; ++c) query[c] = _mm256_loadu_ps(q + 8 * c);
-  for (int64_t t0 = 0; t0 < n; t0 += 8) {
-    const float* rows[8];
-    for (int j = 0; j < 8; ++j) rows[j] = keys[std::min(t0 + j, n - 1)];  // past n: repeated, unused
-    for (int h = 0; h < H; ++h) {
-      __m256 products[8];
-      for (int j = 0; j < 8; ++j) {
-        __m256 acc = _mm256_mul_ps(query[h * CH], _mm256_loadu_ps(rows[j] + h * DH));
-        for (int c = 1; c < CH; ++c) acc = _mm256_fmadd_ps(query[h * CH + c], _mm256_loadu_ps(rows[j] + h * DH + 8 * c), acc);
-        products[j] = acc;
+#ifdef __AVX512F__
+  if constexpr (CH == 1 && H % 2 == 0) {  // two heads of 8 lanes per 16-lane register: half the reductions
+    __m512 query[H / 2];
+    for (int c = 0; c < H / 2; ++c) query[c] = _mm512_loadu_ps(q + 16 * c);
+    for (int64_t t0 = 0; t0 < n; t0 += 8) {
+      const float* rows[8];
+      for (int j = 0; j < 8; ++j) rows[j] = keys[std::min(t0 + j, n - 1)];  // past n: repeated, unused
+      for (int c = 0; c < H / 2; ++c) {
+        __m512 products[8];
+        for (int j = 0; j < 8; ++j) products[j] = _mm512_mul_ps(query[c], _mm512_loadu_ps(rows[j] + 16 * c));
+        const __m512 sums = pair_lane_sums(products);
+        _mm256_storeu_ps(sc + (2 * c) * width + t0, _mm512_castps512_ps256(sums));
+        _mm256_storeu_ps(sc + (2 * c + 1) * width + t0, _mm512_extractf32x8_ps(sums, 1));
       }
-      _mm256_storeu_ps(sc + h * width + t0, lane_sums(products));
+    }
+  } else
+#endif
+  {
+    __m256 query[H * CH];
+    for (int c = 0; c < H * CH; ++c) query[c] = _mm256_loadu_ps(q + 8 * c);
+    for (int64_t t0 = 0; t0 < n; t0 += 8) {
+      const float* rows[8];
+      for (int j = 0; j < 8; ++j) rows[j] = keys[std::min(t0 + j, n - 1)];  // past n: repeated, unused
+      for (int h = 0; h < H; ++h) {
+        __m256 products[8];
+        for (int j = 0; j < 8; ++j) {
+          __m256 acc = _mm256_mul_ps(query[h * CH], _mm256_loadu_ps(rows[j] + h * DH));
+          for (int c = 1; c < CH; ++c) acc = _mm256_fmadd_ps(query[h * CH + c], _mm256_loadu_ps(rows[j] + h * DH + 8 * c), acc);
+          products[j] = acc;
+        }
+        _mm256_storeu_ps(sc + h * width + t0, lane_sums(products));
+      }
     }
   }
   float inv[H];
