@@ -38,7 +38,7 @@ class DecoderCache(NamedTuple):
     keys: tuple[Float[Array, "H dh S"], ...]  # per layer: keys of positions 0 .. length - 1 (S: capacity)
     values: tuple[Float[Array, "H dh S"], ...]
     context_keys: Float[Array, "L H dh K"]  # cross-attention onto z, computed once
-    context_values: Float[Array, "L H dh K"]
+    context_values: Float[Array, "L H dh K"]  # (L, H, K, dh) in the compiled CPU step's layout
     # with one latent (K = 1): each layer's cross-attention output, the same for every query
     # (its softmax weight is exactly 1), computed once; unused (zeros) for K > 1
     context_out: Float[Array, "L D"]
@@ -289,7 +289,8 @@ def tile_beams(cache: DecoderCache, beams: int, decoder: Decoder | None = None) 
 
 def _kernel_layout(cache: DecoderCache, beams: int, decoder: Decoder) -> DecoderCache:
     """``beams`` copies of one cache in the compiled CPU step's layout: keys (S, L, 2, beams, D),
-    values empty, previous (beams, d), ancestors (beams, S), the packed weights."""
+    values empty, previous (beams, d), ancestors (beams, S), the packed weights, and the values
+    onto z latent-major, context_values (L, H, K, dh) (transposed once here, not in every step)."""
     from guided_jax.decode.cpu_kernel import pack_decoder
 
     kv = jnp.stack([jnp.stack(pair) for pair in zip(cache.keys, cache.values, strict=True)])  # (L, 2, H, dh, S)
@@ -297,7 +298,8 @@ def _kernel_layout(cache: DecoderCache, beams: int, decoder: Decoder) -> Decoder
     kv = jnp.broadcast_to(kv[:, :, :, None], (kv.shape[0], kv.shape[1], 2, beams, kv.shape[-1]))
     previous = jnp.broadcast_to(cache.previous, (beams, *cache.previous.shape))
     ancestors = jnp.zeros((beams, kv.shape[0]), jnp.int32)
-    return cache._replace(keys=(kv,), values=(), previous=previous, weights=pack_decoder(decoder), ancestors=ancestors)
+    return cache._replace(keys=(kv,), values=(), previous=previous, weights=pack_decoder(decoder), ancestors=ancestors,
+                          context_values=jnp.swapaxes(cache.context_values, -1, -2))  # fmt: skip
 
 
 def single_history(cache: DecoderCache, decoder: Decoder) -> DecoderCache:

@@ -158,7 +158,8 @@ def pack_decoder(decoder) -> jax.Array:
 
 def beam_step(decoder, weights, token, previous, parent, ancestors, goal, position, time, context_out,
               context_keys, context_values, kv):  # fmt: skip
-    """One decoder step of every beam (shapes in ``beam_step.cc``'s header); returns mean, std
+    """One decoder step of every beam (shapes in ``beam_step.cc``'s header; ``context_values``
+    latent-major, (L, H, K, dh), as ``cache._kernel_layout`` keeps them); returns mean, std
     (B, d), the ancestor table (B, S) and this step's keys/values (L, 2, B, D)."""
     if not available():
         raise RuntimeError("the CPU beam-step kernel is unavailable (see the warning)")

@@ -14,7 +14,8 @@
 //   goal (d,) f32
 //   step (2,) s32         position p written by this step (the cache holds 0 .. p-1), time index
 //   context_out (L, D) f32         one latent: each layer's cross-attention output
-//   context_keys, context_values (L, H, dh, K) f32   several latents: the keys/values onto z
+//   context_keys (L, H, dh, K) f32    several latents: the keys onto z (latent index last)
+//   context_values (L, H, K, dh) f32  and their values (latent index first: cache._kernel_layout)
 //   cache (S, L, 2, B, D) f32      keys (0) and values (1) of positions 0 .. p-1, heads in D
 // Results:
 //   mean, std (B, d) f32  the predictive of the next sample
@@ -205,14 +206,13 @@ Weights read_weights(const Dims& m, const float* packed) {
 }
 
 struct Scratch {
-  std::vector<float> features, velocity, h, x, q, kv, mixed, out, hidden, head, scores, latent_values;
+  std::vector<float> features, velocity, h, x, q, kv, mixed, out, hidden, head, scores;
   std::vector<const float*> row_pointers;
   void reserve(const Dims& m) {
     const int64_t B = m.beams, D = m.dim;
     features.resize(B * m.features), velocity.resize(B * m.data_dim), h.resize(B * D), x.resize(B * D), q.resize(B * D), kv.resize(B * 2 * D);
     mixed.resize(B * D), out.resize(B * D), hidden.resize(B * std::max(m.hidden, D)), head.resize(B * 2 * m.data_dim);
     scores.resize(B * (std::max(m.capacity, m.latents) + 8) * m.heads);
-    latent_values.resize(m.dim * m.latents);
     row_pointers.resize(2 * m.capacity);
   }
 };
@@ -293,15 +293,8 @@ void mix_latents_any(const float* p, const float* values_t, int64_t K, int64_t d
   for (int64_t i = 0; i < dh; ++i) out[i] *= inv;
 }
 
-// values (H, dh, K) -> values_t (H, K, dh): the latent index outermost, for mix_latents.
-void transpose_latent_values(const float* values, int64_t H, int64_t dh, int64_t K, float* values_t) {
-  for (int64_t hd = 0; hd < H; ++hd)
-    for (int64_t i = 0; i < dh; ++i)
-      for (int64_t k = 0; k < K; ++k) values_t[(hd * K + k) * dh + i] = values[(hd * dh + i) * K + k];
-}
-
 // The cross-attention of n queries q (n, H dh) onto K precomputed keys (H, dh, K) (latent index
-// last: the scores run along K in vector lanes) and values, given transposed (H, K, dh), into
+// last: the scores run along K in vector lanes) and values (H, K, dh) (latent index first), into
 // mixed (n, H dh); sc: H K scratch.
 void attend_latents(const float* q, int64_t n, const float* keys, const float* values_t, int64_t H, int64_t dh,
                     int64_t K, float scale, float* sc, float* mixed) {
@@ -358,7 +351,7 @@ GUIDED_JAX_INLINE __m256 lane_sums(const __m256* a) {
   return _mm256_add_ps(_mm256_permute2f128_ps(u0, u1, 0x20), _mm256_permute2f128_ps(u0, u1, 0x31));
 }
 
-#ifdef __AVX512F__
+#if defined(__AVX512F__) && defined(__AVX512DQ__)
 // Eight vectors p[j] of two heads' products, lanes [A | B] of 8 each -> the sums of each head's
 // 8 lanes for j = 0..7: lanes [A's sums for j = 0..7 | B's].
 GUIDED_JAX_INLINE __m512 pair_lane_sums(const __m512* p) {
@@ -377,8 +370,9 @@ GUIDED_JAX_INLINE __m512 pair_lane_sums(const __m512* p) {
 #endif
 
 // One beam's attention, H heads of 8 CH lanes, by AVX2: the scores of 8 positions of a head at a
-// time (their products, then one transposing sum), the softmax along positions, and the mixed
-// values accumulated in H CH vector registers. sc: H rows of n rounded up to 8.
+// time (their products, then one transposing sum; with AVX-512 and heads of 8 lanes, two heads
+// per register), the softmax along positions, and the mixed values accumulated in H CH vector
+// registers. sc: H rows of n rounded up to 8.
 template <int H, int CH>
 void attend_beam_avx2(const Attention& a, int64_t b, const float* q, const float* own, float* sc, float* mixed) {
   constexpr int DH = 8 * CH;
@@ -387,7 +381,7 @@ void attend_beam_avx2(const Attention& a, int64_t b, const float* q, const float
   // were a chain ahead of every load of a row (the value loop ran at a fraction of its fma rate)
   const float **keys = a.row_pointers, **values = a.row_pointers + n;
   for (int64_t t = 0; t < n; ++t) keys[t] = a.key(b, t, own), values[t] = a.value(b, t, own);
-#ifdef __AVX512F__
+#if defined(__AVX512F__) && defined(__AVX512DQ__)
   if constexpr (CH == 1 && H % 2 == 0) {  // two heads of 8 lanes per 16-lane register: half the reductions
     __m512 query[H / 2];
     for (int c = 0; c < H / 2; ++c) query[c] = _mm512_loadu_ps(q + 16 * c);
@@ -578,10 +572,9 @@ void beam_step(const Dims& m, const Weights& w, const float* token, const float*
     } else {
       const int64_t K = m.latents;
       const float* ck = context_keys + l * D * K;  // (H, dh, K)
-      transpose_latent_values(context_values + l * D * K, H, dh, K, s.latent_values.data());
       const float* xc = block_input(m, ca, h, s.x.data(), n);
       dense(xc, n, D, ca.w_in, ca.b_in, D, s.q.data());
-      attend_latents(s.q.data(), n, ck, s.latent_values.data(), H, dh, K, scale, s.scores.data(), s.mixed.data());
+      attend_latents(s.q.data(), n, ck, context_values + l * D * K, H, dh, K, scale, s.scores.data(), s.mixed.data());
       dense(s.mixed.data(), n, D, ca.w_out, ca.b_out, D, s.out.data());
     }
     residual(m, ca, h, s.out.data(), n);
