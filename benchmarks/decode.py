@@ -101,7 +101,7 @@ def main() -> None:
     for beams in (1, 5, 25):
         cons = plain if beams == 1 else obstacles
         ms = _median_ms(lambda b=beams, c=cons: generate(model, start, goal, c, key=jax.random.key(2), beam_size=b,
-                                                          horizon=H).trajectory, max(args.repeat // 4, 3))  # fmt: skip
+                                                          horizon=H).trajectory, args.repeat)  # fmt: skip
         record(f"generate T=64 beam {beams}{' + obstacles' if beams > 1 else ''}", ms)
     z = jnp.zeros((model.config.num_latents, model.config.latent_dim))
     s, g = model.normalizer.encode(start), model.normalizer.encode(goal)

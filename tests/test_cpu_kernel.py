@@ -19,12 +19,15 @@ from guided_jax.model import init_model, tiny_config
 
 pytestmark = pytest.mark.skipif(not cpu_kernel.available(), reason="no C++ compiler for the CPU kernel")
 
-# head size 8 (the vectorised attention), 4 and 2 (the generic one); one and two latents; both norms
+# head sizes 8 and 16 (the vectorised attention: two heads or one per AVX-512 register), 4 and 2
+# (the generic one); one and two latents; both norms; the shipped width 64 (4 heads of 16)
 VARIANTS = [
     dict(velocity_tokens=True),
     dict(num_latents=1, norm="pre", goal_offset_tokens=True),
     dict(num_latents=1, decoder_heads=4, velocity_tokens=True, goal_offset_tokens=True),
     dict(embed_dim=32, decoder_heads=4, num_latents=1, decoder_layers=3, velocity_tokens=True),
+    dict(embed_dim=32, decoder_heads=2, velocity_tokens=True),
+    dict(embed_dim=64, decoder_heads=4, num_latents=1, decoder_layers=2, velocity_tokens=True, goal_offset_tokens=True),
     dict(decoder_heads=8),
 ]
 

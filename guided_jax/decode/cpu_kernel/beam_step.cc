@@ -90,6 +90,9 @@ template <int R>
 inline void dense_rows(const float* x, int64_t r, int64_t inp, const float* w, const float* bias, int64_t out,
                        float* y) {
   int64_t j = 0;
+#if defined(__AVX512F__)
+  for (; j + 64 <= out; j += 64) dense_tile<R, 4>(x, r, inp, w, bias, out, j, y);  // 4 R of the 32 registers
+#endif
   for (; j + 32 <= out; j += 32) dense_tile<R, 2>(x, r, inp, w, bias, out, j, y);
   for (; j + 16 <= out; j += 16) dense_tile<R, 1>(x, r, inp, w, bias, out, j, y);
   for (; j < out; ++j)  // a last few columns (the head's 2 d outputs)
@@ -369,6 +372,61 @@ GUIDED_JAX_INLINE __m512 pair_lane_sums(const __m512* p) {
 }
 #endif
 
+#if defined(__AVX512F__) && defined(__AVX512DQ__)
+// mixed (H DH) = inv[h] * sum_t sc[h * width + t] values[t][h DH ..], DH = 8 CH, in 16-lane registers,
+// even and odd positions in two sets of accumulators (two fma chains). CH = 2: a head per register,
+// its weight broadcast. CH = 1 (H even): two heads per register; per 8 positions the pair's weights
+// are loaded into one register [head 2c | head 2c + 1] and each position's [w, .., w | w', .., w']
+// permuted out of it (one permute in place of two broadcasts, one fma in place of two).
+template <int H, int CH>
+GUIDED_JAX_INLINE void mix_values_avx512(const float* const* values, const float* sc, int64_t width, int64_t n,
+                                         const float* inv, float* mixed) {
+  constexpr int R = CH == 2 ? H : H / 2;  // 16-lane registers per value row
+  __m512 acc[2][R];
+#pragma GCC unroll 16
+  for (int c = 0; c < R; ++c) acc[0][c] = acc[1][c] = _mm512_setzero_ps();
+  if constexpr (CH == 2) {
+    int64_t t = 0;
+    const auto add_position = [&](__m512* into, int64_t t) {
+      const float* v = values[t];
+#pragma GCC unroll 16
+      for (int h = 0; h < H; ++h)
+        into[h] = _mm512_fmadd_ps(_mm512_set1_ps(sc[h * width + t]), _mm512_loadu_ps(v + 16 * h), into[h]);
+    };
+    for (; t + 2 <= n; t += 2) add_position(acc[0], t), add_position(acc[1], t + 1);
+    if (t < n) add_position(acc[0], t);
+  } else {
+    __m512i pick[8];  // lanes 0-7: element j, lanes 8-15: element 8 + j
+#pragma GCC unroll 8
+    for (int j = 0; j < 8; ++j)
+      pick[j] = _mm512_inserti64x4(_mm512_set1_epi32(j), _mm256_set1_epi32(8 + j), 1);
+    for (int64_t t0 = 0; t0 < n; t0 += 8) {
+      __m512 weights[R];
+#pragma GCC unroll 16
+      for (int c = 0; c < R; ++c)
+        weights[c] = _mm512_insertf32x8(_mm512_castps256_ps512(_mm256_loadu_ps(sc + 2 * c * width + t0)),
+                                        _mm256_loadu_ps(sc + (2 * c + 1) * width + t0), 1);
+      const int64_t count = std::min<int64_t>(8, n - t0);
+#pragma GCC unroll 8
+      for (int j = 0; j < 8; ++j) {
+        if (j >= count) break;
+        const float* v = values[t0 + j];
+#pragma GCC unroll 16
+        for (int c = 0; c < R; ++c)
+          acc[j & 1][c] = _mm512_fmadd_ps(_mm512_permutexvar_ps(pick[j], weights[c]), _mm512_loadu_ps(v + 16 * c),
+                                          acc[j & 1][c]);
+      }
+    }
+  }
+#pragma GCC unroll 16
+  for (int c = 0; c < R; ++c) {
+    const __m512 scale = CH == 2 ? _mm512_set1_ps(inv[c])
+                                 : _mm512_insertf32x8(_mm512_set1_ps(inv[2 * c]), _mm256_set1_ps(inv[2 * c + 1]), 1);
+    _mm512_storeu_ps(mixed + 16 * c, _mm512_mul_ps(_mm512_add_ps(acc[0][c], acc[1][c]), scale));
+  }
+}
+#endif
+
 // One beam's attention, H heads of 8 CH lanes, by AVX2: the scores of 8 positions of a head at a
 // time (their products, then one transposing sum; with AVX-512 and heads of 8 lanes, two heads
 // per register), the softmax along positions, and the mixed values accumulated in H CH vector
@@ -428,6 +486,12 @@ void attend_beam_avx2(const Attention& a, int64_t b, const float* q, const float
     for (int64_t t = 0; t < n; ++t) row[t] = fast_exp(row[t] - best);
     inv[h] = 1.0f / sum8(row, n);
   }
+#if defined(__AVX512F__) && defined(__AVX512DQ__)
+  if constexpr (CH == 2 || (CH == 1 && H % 2 == 0)) {  // the weighted values in 16-lane registers
+    mix_values_avx512<H, CH>(values, sc, width, n, inv, mixed);
+    return;
+  }
+#endif
   // the weighted values, even and odd positions in two sets of accumulators (two fma chains)
   __m256 acc[2][H * CH];
 #pragma GCC unroll 16
