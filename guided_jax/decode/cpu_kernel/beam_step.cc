@@ -437,8 +437,20 @@ void attend_beam_avx2(const Attention& a, int64_t b, const float* q, const float
   const int64_t n = a.p + 1, width = (n + 7) / 8 * 8;
   // the rows' addresses first: computed in the loops below, their multiplies and table loads
   // were a chain ahead of every load of a row (the value loop ran at a fraction of its fma rate)
+  // (as Attention::key and ::value, with the fields in locals: stores through the pointers
+  // could alias the struct, so its fields were loaded again for every position)
   const float **keys = a.row_pointers, **values = a.row_pointers + n;
-  for (int64_t t = 0; t < n; ++t) keys[t] = a.key(b, t, own), values[t] = a.value(b, t, own);
+  {
+    constexpr int64_t D = H * DH;
+    const float* cache = a.cache;
+    const int32_t* row = a.rows + (a.first + b) * a.S;
+    const int64_t stride = a.stride, value_offset = a.B * D, p = a.p;
+    for (int64_t t = 0; t < p; ++t) {
+      const float* key = cache + t * stride + row[t] * D;
+      keys[t] = key, values[t] = key + value_offset;
+    }
+    keys[p] = own + b * 2 * D, values[p] = own + b * 2 * D + D;
+  }
 #if defined(__AVX512F__) && defined(__AVX512DQ__)
   if constexpr (CH == 1 && H % 2 == 0) {  // two heads of 8 lanes per 16-lane register: half the reductions
     __m512 query[H / 2];
@@ -483,7 +495,7 @@ void attend_beam_avx2(const Attention& a, int64_t b, const float* q, const float
     float best = lanes[0];
     for (int j = 1; j < 8 && j < n; ++j) best = std::max(best, lanes[j]);
     for (int64_t t = n / 8 * 8; t < n; ++t) best = std::max(best, row[t]);
-    for (int64_t t = 0; t < n; ++t) row[t] = fast_exp(row[t] - best);
+    for (int64_t t = 0; t < width; ++t) row[t] = fast_exp(row[t] - best);  // past n: finite, unused
     inv[h] = 1.0f / sum8(row, n);
   }
 #if defined(__AVX512F__) && defined(__AVX512DQ__)
