@@ -13,7 +13,10 @@ so a change worth a few per cent is invisible when its A and B run in separate p
 both programs are compiled first (the switch is read when a program is traced), then called
 alternately, A B, B A, ..., so drift falls on both alike. Prints the largest difference between
 their trajectories (0 for a pure speed change) and each one's median, minimum and 10th
-percentile. Problem: ``decode_problem`` (compact config, ``--width``, 3 spheres, one start and goal).
+percentile. Problem: ``decode_problem`` (compact config, ``--width``, 3 spheres, one start and goal);
+the model, start and constraints are the compiled program's arguments, as ``generate`` passes
+them (``--constants``: compiled in, which lets XLA fold what depends on them alone: 1.9 ms of a
+~10 ms beam-25 generate in session 20, so A/B figures of the two forms do not compare).
 ``--baseline-kernel DIR`` builds the CPU kernels from another checkout's sources (a git worktree
 of the baseline) and registers them as ``cpu_kernel.TARGET + "_baseline"`` (and the penalty's
 likewise): two builds of the C++ kernel, A/B in one process.
@@ -45,6 +48,9 @@ def main() -> None:
     parser.add_argument("--baseline-kernel", metavar="DIR",
                         help="register the CPU kernels built from DIR's sources as TARGET + '_baseline'")  # fmt: skip
     parser.add_argument("--donate", action="store_true", help="with --stream: StreamStepper(donate_state=True)")
+    parser.add_argument("--constants", action="store_true",
+                        help="model, start and constraints as compiled-in constants (before session 20 the only "
+                             "form; generate() passes them as arguments, and XLA then folds less)")  # fmt: skip
     parser.add_argument("--stream", action="store_true",
                         help="time StreamStepper ticks (--calls episodes of each), not generate")  # fmt: skip
     args = parser.parse_args()
@@ -61,21 +67,30 @@ def main() -> None:
     if args.stream:
         return stream_ab(module, args, values, model, start, goal, cons)
 
-    def one(key, goal):
-        return generate(model, start, goal, cons, key=key, beam_size=args.beams).trajectory
+    if args.constants:  # model, start and constraints compiled in (XLA folds what depends on them alone)
 
+        def one(key, goal):
+            return generate(model, start, goal, cons, key=key, beam_size=args.beams).trajectory
+
+        inputs = (key, goal)
+    else:  # as generate() runs them: arguments of the program
+
+        def one(model, start, cons, key, goal):
+            return generate(model, start, goal, cons, key=key, beam_size=args.beams).trajectory
+
+        inputs = (model, start, cons, key, goal)
     programs = {}
     for value in values:
         setattr(module, args.flag, value)
         jax.clear_caches()  # trace again: the inner jitted functions read the switch when traced
-        programs[value] = jax.jit(one).lower(key, goal).compile()
-    a, b = (np.asarray(programs[v](key, goal)) for v in values)
+        programs[value] = jax.jit(one).lower(*inputs).compile()
+    a, b = (np.asarray(programs[v](*inputs)) for v in values)
     print(f"largest |A - B| over the trajectory: {np.abs(a - b).max():.3g}")
     times = {value: [] for value in values}
     for i in range(args.calls):
         for value in values if i % 2 else values[::-1]:
             started = time.perf_counter()
-            jax.block_until_ready(programs[value](key, goal))
+            jax.block_until_ready(programs[value](*inputs))
             times[value].append(1e3 * (time.perf_counter() - started))
     for value in values:
         t = np.array(times[value])

@@ -66,6 +66,11 @@ def decode_call(args):
 
     model, start, goal, cons = decode_problem(width=args.width)
     keys, goals = batch_of_goals(goal, max(args.batch, 1))
+    if args.arguments:  # as generate() runs: model, start and constraints are arguments, not constants
+        one = lambda m, s, c, k, g: generate(m, s, g, c, key=k, beam_size=args.beams).trajectory  # noqa: E731
+        run = jax.jit(jax.vmap(one, in_axes=(None, None, None, 0, 0)) if args.batch else
+                      lambda m, s, c, k, g: one(m, s, c, k[0], g[0]))  # fmt: skip
+        return (lambda: run(model, start, cons, keys, goals)), run.lower(model, start, cons, keys, goals)
     one = lambda k, g: generate(model, start, g, cons, key=k, beam_size=args.beams).trajectory  # noqa: E731
     run = jax.jit(jax.vmap(one)) if args.batch else jax.jit(lambda k, g: one(k[0], g[0]))
     return (lambda: run(keys, goals)), run.lower(keys, goals)
@@ -132,6 +137,9 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=32)
     parser.add_argument("--beams", type=int, default=25)
     parser.add_argument("--donate", action="store_true", help="stream: StreamStepper(donate_state=True)")
+    parser.add_argument("--arguments", action="store_true",
+                        help="decode: the model, start and constraints as the program's arguments (as generate() "
+                             "runs), not compiled-in constants")  # fmt: skip
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--top", type=int, default=40)
     add_attention_options(parser)
