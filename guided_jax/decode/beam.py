@@ -230,14 +230,7 @@ def score_predictive(u, predictive: BeamPredictive, mean, std, x_t, score, j, co
 
     zeros = jnp.zeros(u.shape[:2], u.dtype)
     ok = jnp.broadcast_to(predictive.guided.feasible[:, None], u.shape[:2])
-    if kinematics is None and _cpu_penalty():
-        # no conditional: the kernel skips inactive spheres itself, and with the candidates as a
-        # cond's operand XLA fused their final selects into one scalar loop (dynamic_update_slice,
-        # then slice: ~30-60 µs per step); generate() 10.25 -> 8.11 ms median (session 20). Joint-space
-        # models keep the cond: without obstacles it skips the candidates' forward kinematics
-        penalty = penalty(cand)
-    else:
-        penalty = jax.lax.cond(obstacles.active.any(), penalty, lambda _: zeros, cand)
+    penalty = jax.lax.cond(obstacles.active.any(), penalty, lambda _: zeros, cand)
     cand = jnp.moveaxis(cand, 0, -1)  # (B, R, d)
     cand_logp = -gaussian_nll(cand, mean[:, None], std[:, None]).sum(-1)  # summed over d last: a sum over the
     return cand, ok, cand_logp, score[:, None] + cand_logp - penalty  # leading axis rounded differently under vmap

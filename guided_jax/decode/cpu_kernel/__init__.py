@@ -36,12 +36,10 @@ HEADERS = (Path(__file__).with_name("ffi_common.h"),)
 
 
 # How many threads one call splits its beams (vmapped: its problems) over, the calling thread
-# among them: 0, as many as XLA's intra-op thread pool has where each gets enough work (about
-# 2.5 M multiply-adds: a width-64 beam-25 step is split, a width-32 one not, since on this
-# 2-core CPU two threads made the latter 18 % slower: benchmarks/RESULTS.md, session 20);
-# 1, the calling thread alone; n, n (the extra ones queued on that pool). Read when a program is
-# traced; its default comes from the environment variable GUIDED_JAX_KERNEL_THREADS (the test
-# suite sets 1: two workers share two cores).
+# among them: 0, as many as XLA's intra-op thread pool has (beam-25 ``generate`` 26-28 % faster on
+# this 2-core CPU: benchmarks/RESULTS.md, session 16); 1, the calling thread alone; n, n (the
+# extra ones queued on that pool). Read when a program is traced; its default comes from the
+# environment variable GUIDED_JAX_KERNEL_THREADS (the test suite sets 1: two workers share two cores).
 def _threads_from_environment() -> int:
     value = os.environ.get("GUIDED_JAX_KERNEL_THREADS", "0").strip()
     if not value.isdigit():

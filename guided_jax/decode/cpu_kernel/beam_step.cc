@@ -724,16 +724,9 @@ ffi::Error BeamStepImpl(ffi::AnyBuffer weights, ffi::AnyBuffer token, ffi::AnyBu
       return ffi::Error::InvalidArgument("beam_step: position or time index out of range");
   }
   // Work items: whole problems where there are at least as many as threads, else each problem's
-  // beams in `parts` contiguous ranges of at least 4 beams. threads: 0, the pool's size, with
-  // parts of at least kMinPartWork multiply-adds (the dense products and the attention over half
-  // the positions): on this project's 2-core VM, beam-25 generate at width 32 (1.4 M per step)
-  // ran 18 % slower on two threads than on one, at width 64 (5.3 M) 3 % faster (RESULTS.md,
-  // session 20); n > 0: n parts wherever there are beams for them.
-  constexpr int64_t kMinPartWork = 2500000;
+  // beams in `parts` contiguous ranges of at least 4 beams. threads: 0, the pool's size.
   const int64_t workers = threads > 0 ? threads : std::max<int64_t>(1, pool.num_threads());
-  const int64_t beam_work = L * (D * (4 * D + 2 * m.hidden) + S * D);
-  const int64_t by_work = threads > 0 ? workers : B * beam_work / kMinPartWork;
-  const int64_t parts = batch.count >= workers ? 1 : std::max<int64_t>(1, std::min({workers, B / 4, by_work}));
+  const int64_t parts = batch.count >= workers ? 1 : std::max<int64_t>(1, std::min(workers, B / 4));
   const int64_t items = batch.count * parts;
   const auto run = [&](int64_t item) {
     const int64_t n = item / parts, part = item % parts;
