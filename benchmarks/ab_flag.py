@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import functools
 import importlib
 import time
 
@@ -67,18 +68,12 @@ def main() -> None:
     if args.stream:
         return stream_ab(module, args, values, model, start, goal, cons)
 
+    def one(model, start, cons, key, goal):  # as generate() runs: all of them arguments of the program
+        return generate(model, start, goal, cons, key=key, beam_size=args.beams).trajectory
+
+    inputs = (model, start, cons, key, goal)
     if args.constants:  # model, start and constraints compiled in (XLA folds what depends on them alone)
-
-        def one(key, goal):
-            return generate(model, start, goal, cons, key=key, beam_size=args.beams).trajectory
-
-        inputs = (key, goal)
-    else:  # as generate() runs them: arguments of the program
-
-        def one(model, start, cons, key, goal):
-            return generate(model, start, goal, cons, key=key, beam_size=args.beams).trajectory
-
-        inputs = (model, start, cons, key, goal)
+        one, inputs = functools.partial(one, model, start, cons), (key, goal)
     programs = {}
     for value in values:
         setattr(module, args.flag, value)

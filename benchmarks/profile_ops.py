@@ -7,19 +7,21 @@
 ``train``: the optimisation step of ``benchmarks/train.py`` (ours or the eqx reference);
 ``stream``: one ``StreamStepper`` tick (``--beams`` candidates, 3 spheres, ``--width``,
 ``--donate``: the state donated);
-``decode``: beam-25 ``generate`` with 3 spheres vmapped over ``--batch`` goals (0: one problem,
-no vmap; compact config, ``--width``). The step runs ``--steps`` times under ``jax.profiler.trace``; every trace event
-that names an HLO op (GPU kernels on a GPU, thunks on a CPU) is summed per op. Writes
-``ops.json`` (per op: total µs per step, calls per step, its fusion's HLO text head) and
-``optimized_hlo.txt`` (the compiled module) under ``--out``, and prints the top ``--top`` ops
-with the share of the step each takes. Times are device (kernel) times: on a GPU their sum can
-be below the wall time per step (launch gaps), which is printed too.
+``decode``: beam-25 ``generate`` with 3 spheres vmapped over ``--batch`` goals (0: one problem, no
+vmap; compact config, ``--width``; the model, start and constraints as the program's arguments, as
+``generate`` passes them, or with ``--constants`` compiled in). The step runs ``--steps`` times
+under ``jax.profiler.trace``; every trace event that names an HLO op (GPU kernels on a GPU, thunks
+on a CPU) is summed per op. Writes ``ops.json`` (per op: total µs per step, calls per step, its
+fusion's HLO text head) and ``optimized_hlo.txt`` (the compiled module) under ``--out``, and
+prints the top ``--top`` ops with the share of the step each takes. Times are device (kernel)
+times: on a GPU their sum can be below the wall time per step (launch gaps), which is printed too.
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import functools
 import glob
 import json
 import os
@@ -66,14 +68,18 @@ def decode_call(args):
 
     model, start, goal, cons = decode_problem(width=args.width)
     keys, goals = batch_of_goals(goal, max(args.batch, 1))
-    if args.arguments:  # as generate() runs: model, start and constraints are arguments, not constants
-        one = lambda m, s, c, k, g: generate(m, s, g, c, key=k, beam_size=args.beams).trajectory  # noqa: E731
-        run = jax.jit(jax.vmap(one, in_axes=(None, None, None, 0, 0)) if args.batch else
-                      lambda m, s, c, k, g: one(m, s, c, k[0], g[0]))  # fmt: skip
-        return (lambda: run(model, start, cons, keys, goals)), run.lower(model, start, cons, keys, goals)
-    one = lambda k, g: generate(model, start, g, cons, key=k, beam_size=args.beams).trajectory  # noqa: E731
-    run = jax.jit(jax.vmap(one)) if args.batch else jax.jit(lambda k, g: one(k[0], g[0]))
-    return (lambda: run(keys, goals)), run.lower(keys, goals)
+    # as generate() runs: model, start and constraints are the program's arguments (--constants: compiled in)
+    one = lambda m, s, c, k, g: generate(m, s, g, c, key=k, beam_size=args.beams).trajectory  # noqa: E731
+    run = (
+        jax.vmap(one, in_axes=(None, None, None, 0, 0))
+        if args.batch
+        else (lambda m, s, c, k, g: one(m, s, c, k[0], g[0]))
+    )
+    inputs = (model, start, cons, keys, goals)
+    if args.constants:
+        run, inputs = functools.partial(run, model, start, cons), (keys, goals)
+    run = jax.jit(run)
+    return (lambda: run(*inputs)), run.lower(*inputs)
 
 
 def stream_call(args):
@@ -137,9 +143,9 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=32)
     parser.add_argument("--beams", type=int, default=25)
     parser.add_argument("--donate", action="store_true", help="stream: StreamStepper(donate_state=True)")
-    parser.add_argument("--arguments", action="store_true",
-                        help="decode: the model, start and constraints as the program's arguments (as generate() "
-                             "runs), not compiled-in constants")  # fmt: skip
+    parser.add_argument("--constants", action="store_true",
+                        help="decode: the model, start and constraints compiled in as constants, not the program's "
+                             "arguments as generate() passes them (before session 20 the only form)")  # fmt: skip
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--top", type=int, default=40)
     add_attention_options(parser)

@@ -343,6 +343,23 @@ struct Attention {
     return t == p ? own + b * 2 * H * dh + H * dh
                   : cache + t * stride + B * H * dh + rows[(first + b) * S + t] * H * dh;
   }
+  // key(b, t) and value(b, t) for t = 0 .. p into row_pointers[t] and row_pointers[p + 1 + t],
+  // the fields read into locals first: through the stores, which could alias the struct, the
+  // compiler loaded them again for every position (with the softmax's exp over whole blocks:
+  // 77.0-77.9 -> 66.4-69.9 us per harness step at width 32, session 20)
+  template <int64_t D>  // = H dh, known where it is called
+  void beam_rows(int64_t b, const float* own) const {
+    const int64_t value_offset = B * D, last = p, step = stride;
+    const float* base = cache;
+    const int32_t* row = rows + (first + b) * S;
+    const float** keys = row_pointers;
+    const float** values = row_pointers + last + 1;
+    for (int64_t t = 0; t < last; ++t) {
+      const float* k = base + t * step + row[t] * D;
+      keys[t] = k, values[t] = k + value_offset;
+    }
+    keys[last] = own + b * 2 * D, values[last] = own + b * 2 * D + D;
+  }
 };
 
 #ifdef GUIDED_JAX_AVX2
@@ -370,9 +387,7 @@ GUIDED_JAX_INLINE __m512 pair_lane_sums(const __m512* p) {
                                     _mm512_shuffle_f32x4(low, high, _MM_SHUFFLE(3, 1, 3, 1)));  // A0-3 B0-3 A4-7 B4-7
   return _mm512_shuffle_f32x4(sums, sums, _MM_SHUFFLE(3, 1, 2, 0));
 }
-#endif
 
-#if defined(__AVX512F__) && defined(__AVX512DQ__)
 // mixed (H DH) = inv[h] * sum_t sc[h * width + t] values[t][h DH ..], DH = 8 CH, in 16-lane registers,
 // even and odd positions in two sets of accumulators (two fma chains). CH = 2: a head per register,
 // its weight broadcast. CH = 1 (H even): two heads per register; per 8 positions the pair's weights
@@ -437,20 +452,8 @@ void attend_beam_avx2(const Attention& a, int64_t b, const float* q, const float
   const int64_t n = a.p + 1, width = (n + 7) / 8 * 8;
   // the rows' addresses first: computed in the loops below, their multiplies and table loads
   // were a chain ahead of every load of a row (the value loop ran at a fraction of its fma rate)
-  // (as Attention::key and ::value, with the fields in locals: stores through the pointers
-  // could alias the struct, so its fields were loaded again for every position)
-  const float **keys = a.row_pointers, **values = a.row_pointers + n;
-  {
-    constexpr int64_t D = H * DH;
-    const float* cache = a.cache;
-    const int32_t* row = a.rows + (a.first + b) * a.S;
-    const int64_t stride = a.stride, value_offset = a.B * D, p = a.p;
-    for (int64_t t = 0; t < p; ++t) {
-      const float* key = cache + t * stride + row[t] * D;
-      keys[t] = key, values[t] = key + value_offset;
-    }
-    keys[p] = own + b * 2 * D, values[p] = own + b * 2 * D + D;
-  }
+  a.beam_rows<H * DH>(b, own);
+  const float *const *keys = a.row_pointers, *const *values = a.row_pointers + n;
 #if defined(__AVX512F__) && defined(__AVX512DQ__)
   if constexpr (CH == 1 && H % 2 == 0) {  // two heads of 8 lanes per 16-lane register: half the reductions
     __m512 query[H / 2];
