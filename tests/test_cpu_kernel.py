@@ -36,9 +36,20 @@ VARIANTS = [
 def test_kernel_beam_steps_equal_the_xla_beam_steps(variant, monkeypatch):
     """Beams continued from shuffled parents, step by step to the cache's last position: the
     kernel's predictive equals the XLA ancestry layout's, and so does the ancestor table."""
-    horizon, beams = 12, 5
-    decoder, cache, tokens, parents = beam_decoding_problem(dataclasses.replace(tiny_config(3), **variant), horizon,
-                                                            beams, seed=0)  # fmt: skip
+    _compare_beam_steps(dataclasses.replace(tiny_config(3), **variant), 5, monkeypatch)
+
+
+@pytest.mark.parametrize("beams", [2, 3, 6, 7, 13])
+def test_kernel_beam_steps_equal_the_xla_beam_steps_at_every_row_block(beams, monkeypatch):
+    """The dense products' row blocks of 2 to 6 rows (13 beams: 5 + 4 + 4; 7: 4 + 3) each
+    equal the XLA step."""
+    config = dataclasses.replace(tiny_config(3), embed_dim=32, decoder_heads=4, num_latents=1, velocity_tokens=True)
+    _compare_beam_steps(config, beams, monkeypatch)
+
+
+def _compare_beam_steps(config, beams: int, monkeypatch):
+    horizon = 12
+    decoder, cache, tokens, parents = beam_decoding_problem(config, horizon, beams, seed=0)
     monkeypatch.setattr(cache_module, "CPU_KERNEL", False)
     monkeypatch.setattr(cache_module, "ANCESTRY_CACHE", True)
     xla = tile_beams(cache, beams, decoder)
@@ -53,7 +64,7 @@ def test_kernel_beam_steps_equal_the_xla_beam_steps(variant, monkeypatch):
         np.testing.assert_allclose(kernel_std, std, rtol=1e-5, atol=1e-6)
         np.testing.assert_array_equal(kernel.ancestors, xla.ancestors)
     assert int(kernel.length) == horizon
-    moved = select_beams(kernel, jnp.array([4, 3, 2, 1, 0]))
+    moved = select_beams(kernel, jnp.arange(beams)[::-1])
     np.testing.assert_array_equal(moved.ancestors, kernel.ancestors[::-1])
 
 

@@ -103,12 +103,29 @@ inline void dense_rows(const float* x, int64_t r, int64_t inp, const float* w, c
     }
 }
 
-// y (rows, out) = x (rows, inp) @ w (inp, out) + bias, by blocks of 5 rows (25 beams: 5 blocks).
+// y (rows, out) = x (rows, inp) @ w (inp, out) + bias, by blocks of at most 6 rows (5 without
+// AVX-512's 32 registers) of as even sizes as can be: 13 rows 5 + 4 + 4, 12 rows 6 + 6, where
+// 5 + 5 + 2 + 1 and 5 + 5 + 2 read the weights as often for less work (the halves of 25 beams
+// on two threads: 100 -> 91 and 86 -> 78 us per step at width 64 in the harness, session 21).
 void dense(const float* x, int64_t rows, int64_t inp, const float* w, const float* bias, int64_t out, float* y) {
-  int64_t r = 0;
-  for (; r + 5 <= rows; r += 5) dense_rows<5>(x, r, inp, w, bias, out, y);
-  for (; r + 2 <= rows; r += 2) dense_rows<2>(x, r, inp, w, bias, out, y);
-  for (; r < rows; ++r) dense_rows<1>(x, r, inp, w, bias, out, y);
+#if defined(__AVX512F__)
+  constexpr int64_t kMaxRows = 6;
+#else
+  constexpr int64_t kMaxRows = 5;
+#endif
+  const int64_t blocks = (rows + kMaxRows - 1) / kMaxRows;
+  for (int64_t b = 0, r = 0; b < blocks; ++b) {
+    const int64_t size = rows / blocks + (b < rows % blocks);
+    switch (size) {
+      case 6: dense_rows<6>(x, r, inp, w, bias, out, y); break;
+      case 5: dense_rows<5>(x, r, inp, w, bias, out, y); break;
+      case 4: dense_rows<4>(x, r, inp, w, bias, out, y); break;
+      case 3: dense_rows<3>(x, r, inp, w, bias, out, y); break;
+      case 2: dense_rows<2>(x, r, inp, w, bias, out, y); break;
+      default: dense_rows<1>(x, r, inp, w, bias, out, y); break;
+    }
+    r += size;
+  }
 }
 
 // Sum of x[0 .. n) by 8 partial sums (a reduction the compiler vectorises; a plain running sum it
