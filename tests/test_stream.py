@@ -1,5 +1,6 @@
 """Streaming: the same trajectory as generate(), measured feedback, changing constraints."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -84,6 +85,24 @@ def test_stream_step_under_jit_and_the_stepper_equal_plain_stream_step(model):
     np.testing.assert_allclose(traced, stream_step(m, state, cons)[1], rtol=1e-6, atol=1e-7)
     with pytest.raises(ValueError, match="velocity|VelocityBounds"):  # checked on a new Constraints value
         step(state, [gj.VelocityBounds(0.1, -0.1)])
+
+
+def test_stream_step_follows_the_model_it_is_given(model):
+    """stream_step keeps the last decoder's packed weights for the compiled step: alternating two
+    models, each tick still uses the weights of the model passed (each equals its own stepper)."""
+    m, data = model
+    other = jax.tree.map(lambda a: a * 1.1 if eqx.is_inexact_array(a) else a, m)
+    start, goal = jnp.asarray(data.ee[2, 0]), jnp.asarray(data.ee[2, -1])
+    cons = Constraints.create(3)
+    state = stream_init(m, start, goal, key=jax.random.key(6), beam_size=3, horizon=H)
+    steppers = {id(m): gj.StreamStepper(m), id(other): gj.StreamStepper(other)}
+    for _ in range(4):
+        for mm in (m, other, m):
+            _, plain = stream_step(mm, state, cons)
+            _, stepped = steppers[id(mm)](state, cons)
+            np.testing.assert_allclose(plain, stepped, rtol=1e-6, atol=1e-7)
+        state, _ = stream_step(m, state, cons)
+    assert not np.allclose(stream_step(m, state, cons)[1], stream_step(other, state, cons)[1])
 
 
 def test_a_stepper_that_donates_its_state_streams_the_same_setpoints(model):

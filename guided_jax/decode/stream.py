@@ -14,6 +14,7 @@ minus obstacle penalty), the best one sent. The state holds that one history (no
 from __future__ import annotations
 
 import functools
+import weakref
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -55,8 +56,9 @@ class StreamState(eqx.Module):
     feasible: Bool[Array, ""]
     beams: int = eqx.field(static=True)
     # the cache is in the compiled CPU step's layout (one beam), its packed weights left out: each
-    # step packs them from the model (constants under StreamStepper), since every array of the
-    # state is written anew per step (the weights' copy was 50-68 of a tick's ~850 µs, measured)
+    # step is given them (constants under StreamStepper; stream_step packs them once per decoder,
+    # or under a trace per step), since every array of the state is written anew per step (the
+    # weights' copy was 50-68 of a tick's ~850 µs, measured)
     kernel: bool = eqx.field(static=True, default=False)
 
 
@@ -128,7 +130,26 @@ def stream_step(
     constraints = _prepared(constraints, d, state.draws.shape[0] + 2, model.robot if joint else None)
     observed, use_observed = _observation(observed, d)
     kinematics = _robot_kinematics(model.robot) if model.space == "joint" else None
-    return _step_jit(model, state, constraints, observed, use_observed, kinematics)
+    weights = _packed_weights(model) if state.kernel else None
+    return _step_jit(model, state, constraints, observed, use_observed, kinematics, weights)
+
+
+_last_packed: tuple | None = None  # (weak reference to a decoder, its packed weights)
+
+
+def _packed_weights(model: TrajectoryModel) -> Array | None:
+    """``pack_decoder`` of the model's decoder for the compiled CPU step, kept for the last
+    decoder seen (an immutable pytree: the same object, the same weights), so that a control
+    loop calling :func:`stream_step` packs them once, not every tick (the ~1 MB concatenation
+    was most of a tick's cost); None under a trace, where the step packs them itself."""
+    global _last_packed
+    decoder = model.cvae.decoder
+    if _last_packed is not None and _last_packed[0]() is decoder:  # concrete when kept, so still
+        return _last_packed[1]
+    if any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves(decoder)):
+        return None
+    _last_packed = (weakref.ref(decoder), pack_decoder(decoder))
+    return _last_packed[1]
 
 
 class StreamStepper:
@@ -202,7 +223,8 @@ def _flag(value: bool) -> Array:
         return jnp.asarray(value)
 
 
-def _step(model, state: StreamState, cons: Constraints, observed, use_observed, kinematics):
+def _step(model, state: StreamState, cons: Constraints, observed, use_observed, kinematics, weights=None):
+    """One tick; ``weights``: the decoder packed for the compiled CPU step, or None (packed here)."""
     norm = model.normalizer
     horizon = capacity(state.cache)  # capacity = horizon
     done = state.step >= horizon - 1  # past the last sample: keep the state, return the goal
@@ -210,18 +232,19 @@ def _step(model, state: StreamState, cons: Constraints, observed, use_observed, 
     return jax.lax.cond(
         done,
         lambda: (state, norm.decode(state.goal)),
-        lambda: _advance_stream(model, state, cons, observed, use_observed, kinematics, horizon),
+        lambda: _advance_stream(model, state, cons, observed, use_observed, kinematics, horizon, weights),
     )
 
 
-def _advance_stream(model, state: StreamState, cons: Constraints, observed, use_observed, kinematics, horizon: int):
+def _advance_stream(model, state: StreamState, cons: Constraints, observed, use_observed, kinematics, horizon: int,
+                    weights=None):  # fmt: skip
     norm, decoder, R = model.normalizer, model.cvae.decoder, state.beams
     ncons = _normalised(cons, norm.mean, norm.scale)
     token = jnp.where(use_observed, norm.encode(observed), state.pending)
     cache = state.cache
     if state.kernel:  # the compiled CPU step, which reads its dims off the input-major form
         decoder = input_major(decoder)
-        cache = cache._replace(weights=pack_decoder(decoder))
+        cache = cache._replace(weights=pack_decoder(decoder) if weights is None else weights)
     cache, mean, std = decode_beams(decoder, cache, token[None])  # one history: one "beam"
     cache, mean, std = cache._replace(weights=None), mean[0], std[0]
     j = state.step  # 0-based index of the sample to generate (x_t = token at index j - 1)
