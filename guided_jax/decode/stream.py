@@ -143,13 +143,21 @@ def _packed_weights(model: TrajectoryModel) -> Array | None:
     loop calling :func:`stream_step` packs them once, not every tick (the ~1 MB concatenation
     was most of a tick's cost); None under a trace, where the step packs them itself."""
     global _last_packed
-    decoder = model.cvae.decoder
-    if _last_packed is not None and _last_packed[0]() is decoder:  # concrete when kept, so still
-        return _last_packed[1]
+    decoder, last = model.cvae.decoder, _last_packed  # read once: another thread may replace it
+    if last is not None and last[0]() is decoder:  # concrete when kept, so still
+        return last[1]
     if any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves(decoder)):
         return None
-    _last_packed = (weakref.ref(decoder), pack_decoder(decoder))
-    return _last_packed[1]
+    packed = pack_decoder(decoder)
+    _last_packed = (weakref.ref(decoder, _forget_packed), packed)
+    return packed
+
+
+def _forget_packed(reference) -> None:
+    """Drops the kept weights with their decoder (a weak reference's callback)."""
+    global _last_packed
+    if _last_packed is not None and _last_packed[0] is reference:
+        _last_packed = None
 
 
 class StreamStepper:
