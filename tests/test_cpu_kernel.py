@@ -175,6 +175,26 @@ def test_beams_split_over_threads_equal_one_thread(monkeypatch):
         np.testing.assert_array_equal(one, three)
 
 
+def test_kernel_updates_an_unbatched_cache_under_vmap(monkeypatch):
+    """The kernel writes the new keys/values into the cache's own buffer, so under vmap an
+    unbatched cache is given one per problem (nested vmaps too): each equals its own call."""
+    beams, horizon = 4, 8
+    decoder, cache, tokens, parents = beam_decoding_problem(tiny_config(3), horizon, beams, seed=2)
+    monkeypatch.setattr(cache_module, "CPU_KERNEL", True)
+    tiled = tile_beams(cache, beams, decoder)
+    moved = jnp.stack([tokens[0], tokens[0][::-1], 2 * tokens[0]])  # (3, B, d)
+    step = lambda t: decode_beams(decoder, tiled, t, parents[0])  # noqa: E731
+    once = jax.jit(jax.vmap(step))(moved)
+    twice = jax.jit(jax.vmap(jax.vmap(step)))(jnp.stack([moved, moved[::-1]]))
+    for i in range(3):
+        single = jax.jit(step)(moved[i])
+        for a, b, c in zip(jax.tree.leaves(single), jax.tree.leaves(once), jax.tree.leaves(twice), strict=True):
+            np.testing.assert_array_equal(b[i], a)
+            np.testing.assert_array_equal(c[0, i], a)
+            np.testing.assert_array_equal(c[1, 2 - i], a)
+    np.testing.assert_array_equal(tiled.keys[0], tile_beams(cache, beams, decoder).keys[0])  # the input kept
+
+
 def _spheres(key, count: int = 4):
     a, b = jax.random.split(key)
     return Spheres(center=jax.random.uniform(a, (count, 3)), radius=0.1 + 0.2 * jax.random.uniform(b, (count,)),

@@ -345,16 +345,16 @@ def decode_beams(
 
 
 def _kernel_step(decoder: Decoder, cache: DecoderCache, tokens, parent):
-    """:func:`decode_beams` by the compiled CPU step; the new keys/values written at position p."""
+    """:func:`decode_beams` by the compiled CPU step, which writes the new keys/values at position p
+    of the cache's own buffer."""
     from guided_jax.decode.cpu_kernel import beam_step
 
     p = cache.length
     parent = jnp.arange(tokens.shape[0]) if parent is None else parent
-    mean, std, ancestors, new_kv = beam_step(
+    mean, std, ancestors, kv = beam_step(
         decoder, cache.weights, tokens, cache.previous, parent, cache.ancestors, cache.goal, p, p - 1,
         cache.context_out, cache.context_keys, cache.context_values, cache.keys[0],
     )  # fmt: skip
-    kv = jax.lax.dynamic_update_slice(cache.keys[0], new_kv[None], (p, 0, 0, 0, 0))
     return cache._replace(keys=(kv,), length=p + 1, previous=tokens, ancestors=ancestors), mean, std
 
 

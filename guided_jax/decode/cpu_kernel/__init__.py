@@ -160,7 +160,9 @@ def beam_step(decoder, weights, token, previous, parent, ancestors, goal, positi
               context_keys, context_values, kv):  # fmt: skip
     """One decoder step of every beam (shapes in ``beam_step.cc``'s header; ``context_values``
     latent-major, (L, H, K, dh), as ``cache._kernel_layout`` keeps them); returns mean, std
-    (B, d), the ancestor table (B, S) and this step's keys/values (L, 2, B, D)."""
+    (B, d), the ancestor table (B, S) and the cache ``kv`` (S, L, 2, B, D) with this step's
+    keys/values at ``position``, written into ``kv``'s buffer (XLA copies it first only where
+    ``kv`` is used again)."""
     if not available():
         raise RuntimeError("the CPU beam-step kernel is unavailable (see the warning)")
     layer = decoder.layers[0]
@@ -170,13 +172,9 @@ def beam_step(decoder, weights, token, previous, parent, ancestors, goal, positi
         jax.ShapeDtypeStruct((B, d), jnp.float32),
         jax.ShapeDtypeStruct((B, d), jnp.float32),
         jax.ShapeDtypeStruct((B, S), jnp.int32),
-        jax.ShapeDtypeStruct((L, 2, B, D), jnp.float32),
+        jax.ShapeDtypeStruct(kv.shape, jnp.float32),
     )
-    call = jax.ffi.ffi_call(TARGET, results, vmap_method="expand_dims")
-    step = jnp.stack([position, time]).astype(jnp.int32)
-    return call(
-        weights, token, previous, parent.astype(jnp.int32), ancestors.astype(jnp.int32), goal, step, context_out,
-        context_keys, context_values, kv,
+    attributes = dict(
         dim=np.int64(D), heads=np.int64(layer.self_attention.attention.heads), layers=np.int64(L),
         hidden=np.int64(layer.mlp.hidden.weight.shape[-1]), latents=np.int64(context_keys.shape[-1]),
         max_horizon=np.int64(decoder.embed.positions.shape[0]), velocity=np.int64(decoder.velocity_tokens),
@@ -184,6 +182,33 @@ def beam_step(decoder, weights, token, previous, parent, ancestors, goal, positi
         eps=np.float32(layer.self_attention.norm.eps), std_floor=np.float32(decoder.head.floor),
         threads=np.int64(THREADS),
     )  # fmt: skip
+    step = jnp.stack([position, time]).astype(jnp.int32)
+    return _beam_step_call(results, attributes)(
+        weights, token, previous, parent.astype(jnp.int32), ancestors.astype(jnp.int32), goal, step, context_out,
+        context_keys, context_values, kv,
+    )  # fmt: skip
+
+
+def _beam_step_call(results, attributes):
+    """The FFI call with ``results`` (the last: the cache, aliased to the last argument), as a
+    function whose ``jax.vmap`` passes every argument with the new leading axis, of the batch's
+    size for the cache (its buffer is the result's, so it must have its shape) and of size 1
+    for the other unbatched ones (what ffi_call's ``expand_dims`` does, which would give the
+    cache size 1 too). Nested vmaps add an axis per level."""
+    call = jax.ffi.ffi_call(TARGET, results, vmap_method="expand_dims", input_output_aliases={10: 3})
+
+    @jax.custom_batching.custom_vmap
+    def batched(*args):
+        return tuple(call(*args, **attributes))
+
+    @batched.def_vmap
+    def _rule(axis_size, in_batched, *args):
+        args = [a if b else a[None] for a, b in zip(args, in_batched, strict=True)]
+        args[-1] = jnp.broadcast_to(args[-1], (axis_size, *args[-1].shape[1:]))
+        wider = tuple(jax.ShapeDtypeStruct((axis_size, *r.shape), r.dtype) for r in results)
+        return tuple(_beam_step_call(wider, attributes)(*args)), (True,) * len(results)
+
+    return batched
 
 
 def swept_penalty(last, cand, after, spheres, grow: float) -> jax.Array:

@@ -20,7 +20,9 @@
 // Results:
 //   mean, std (B, d) f32  the predictive of the next sample
 //   ancestors_out (B, S) s32       the ancestor table after this step (row b at position p)
-//   new_kv (L, 2, B, D) f32        this step's keys and values (the caller writes them at p)
+//   cache_out (S, L, 2, B, D) f32  the cache with this step's keys and values at position p: the
+//                                  cache's own buffer (aliased by the caller), so that only
+//                                  position p is written (an XLA update of it cost ~8 us per step)
 
 #include "ffi_common.h"
 
@@ -700,7 +702,7 @@ ffi::Error BeamStepImpl(ffi::AnyBuffer weights, ffi::AnyBuffer token, ffi::AnyBu
                         ffi::AnyBuffer ancestors, ffi::AnyBuffer goal, ffi::AnyBuffer step, ffi::AnyBuffer context_out,
                         ffi::AnyBuffer context_keys, ffi::AnyBuffer context_values, ffi::AnyBuffer cache,
                         ffi::Result<ffi::AnyBuffer> mean, ffi::Result<ffi::AnyBuffer> std_out,
-                        ffi::Result<ffi::AnyBuffer> ancestors_out, ffi::Result<ffi::AnyBuffer> new_kv, int64_t dim,
+                        ffi::Result<ffi::AnyBuffer> ancestors_out, ffi::Result<ffi::AnyBuffer> cache_out, int64_t dim,
                         int64_t heads, int64_t layers, int64_t hidden, int64_t latents, int64_t max_horizon,
                         int64_t velocity, int64_t goal_offset, int64_t pre_norm, float eps, float std_floor,
                         int64_t threads, ffi::ThreadPool pool) {
@@ -726,6 +728,9 @@ ffi::Error BeamStepImpl(ffi::AnyBuffer weights, ffi::AnyBuffer token, ffi::AnyBu
                           {context_values, 4, L * D * K}, {cache, 5, S * L * 2 * B * D}};
   if (!inputs_fit(batch, inputs))
     return ffi::Error::InvalidArgument("beam_step: an input's type or shape does not match the beams, dims or batch");
+  const auto cdims = cache.dimensions();  // updated in place: one cache per problem
+  for (size_t a = 0; a < batch.shape.size(); ++a)
+    if (cdims[a] != batch.shape[a]) return ffi::Error::InvalidArgument("beam_step: the cache must be batched like the results");
   // the weights of each problem (read once where they are not batched, the usual vmap) and
   // every problem's position, checked before any work starts
   std::vector<Weights> problem_weights;
@@ -763,7 +768,7 @@ ffi::Error BeamStepImpl(ffi::AnyBuffer weights, ffi::AnyBuffer token, ffi::AnyBu
               context_keys.typed_data<float>() + at[8], context_values.typed_data<float>() + at[9],
               cache.typed_data<float>() + at[10], mean->typed_data<float>() + n * B * d,
               std_out->typed_data<float>() + n * B * d, ancestors_out->typed_data<int32_t>() + n * B * S,
-              new_kv->typed_data<float>() + n * L * 2 * B * D, first, last - first, scratch);
+              cache_out->typed_data<float>() + (n * S + st[0]) * L * 2 * B * D, first, last - first, scratch);
   };
   parallel_for(items, workers, pool, run);
   return ffi::Error::Success();
@@ -787,7 +792,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GuidedJaxBeamStep, BeamStepImpl,
                                   .Ret<ffi::AnyBuffer>()  // mean
                                   .Ret<ffi::AnyBuffer>()  // std
                                   .Ret<ffi::AnyBuffer>()  // ancestors_out
-                                  .Ret<ffi::AnyBuffer>()  // new_kv
+                                  .Ret<ffi::AnyBuffer>()  // cache_out (the cache, aliased)
                                   .Attr<int64_t>("dim")
                                   .Attr<int64_t>("heads")
                                   .Attr<int64_t>("layers")
