@@ -131,8 +131,14 @@ def test_steps_past_the_end_return_the_goal_and_keep_the_state(model):
     m, data = model
     start, goal = jnp.asarray(data.ee[4, 0]), jnp.asarray(data.ee[4, -1])
     _, state = _stream(m, start, goal, None, jax.random.key(5), beams=2)
+    same = lambda a, b: all(bool(jnp.all(x == y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))  # noqa: E731
+    donating = gj.StreamStepper(m, donate_state=True)  # past the end by the step's "no step" position, no cond
+    given = jax.tree.map(jnp.copy, state)
     for _ in range(2):
         after, setpoint = stream_step(m, state, None)
         np.testing.assert_allclose(setpoint, goal, rtol=1e-6, atol=1e-6)
-        assert all(bool(jnp.all(a == b)) for a, b in zip(jax.tree.leaves(after), jax.tree.leaves(state), strict=True))
+        assert same(after, state)
         state = after
+        given, setpoint = donating(given, None)
+        np.testing.assert_allclose(setpoint, goal, rtol=1e-6, atol=1e-6)
+        assert same(given, state)

@@ -330,7 +330,8 @@ def select_beams(cache: DecoderCache, parent: Int[Array, " B"]) -> DecoderCache:
 
 
 def decode_beams(
-    decoder: Decoder, cache: DecoderCache, tokens: Float[Array, "B d"], parent: Int[Array, " B"] | None = None
+    decoder: Decoder, cache: DecoderCache, tokens: Float[Array, "B d"], parent: Int[Array, " B"] | None = None,
+    skip=None,
 ) -> tuple[DecoderCache, Float[Array, "B d"], Float[Array, "B d"]]:
     """:func:`decode_step` of every beam of a :func:`tile_beams` cache at once; with ``parent``,
     beam b first continues from beam ``parent[b]`` (``select_beams`` fused into the cache writes)."""
@@ -338,23 +339,27 @@ def decode_beams(
         cache, mean, std = decode_step(decoder, cache, tokens[0])
         return cache, mean[None], std[None]
     if cache.weights is not None:
-        return _kernel_step(decoder, cache, tokens, parent)
+        return _kernel_step(decoder, cache, tokens, parent, skip)
     if parent is not None:
         cache = cache._replace(previous=cache.previous[parent])
     return _advance(decoder, cache, tokens, cache.length - 1, parent)
 
 
-def _kernel_step(decoder: Decoder, cache: DecoderCache, tokens, parent):
+def _kernel_step(decoder: Decoder, cache: DecoderCache, tokens, parent, skip=None):
     """:func:`decode_beams` by the compiled CPU step, which writes the new keys/values at position p
     of the cache's own buffer."""
     from guided_jax.decode.cpu_kernel import beam_step
 
     p = cache.length
     parent = jnp.arange(tokens.shape[0]) if parent is None else parent
+    position = p if skip is None else jnp.where(skip, -1, p)
     mean, std, ancestors, kv = beam_step(
-        decoder, cache.weights, tokens, cache.previous, parent, cache.ancestors, cache.goal, p, p - 1,
-        cache.context_out, cache.context_keys, cache.context_values, cache.keys[0],
+        decoder, cache.weights, tokens, cache.previous, parent, cache.ancestors, cache.goal, position,
+        jnp.maximum(p - 1, 0), cache.context_out, cache.context_keys, cache.context_values, cache.keys[0],
     )  # fmt: skip
+    if skip is not None:
+        return cache._replace(keys=(kv,), length=jnp.where(skip, p, p + 1), ancestors=ancestors,
+                              previous=jnp.where(skip, cache.previous, tokens)), mean, std  # fmt: skip
     return cache._replace(keys=(kv,), length=p + 1, previous=tokens, ancestors=ancestors), mean, std
 
 

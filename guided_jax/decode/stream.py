@@ -182,7 +182,8 @@ class StreamStepper:
         if not isinstance(donate_state, bool):
             raise ValueError(f"donate_state must be True or False, got {donate_state!r}")
         self.model, self.joint_limits = model, joint_limits
-        self._step = jax.jit(functools.partial(_step, model), donate_argnums=(0,) if donate_state else ())
+        self._step = jax.jit(functools.partial(_step, model, donated=donate_state),
+                             donate_argnums=(0,) if donate_state else ())  # fmt: skip
         self._kinematics = _robot_kinematics(model.robot) if model.space == "joint" else None
         self._checked: tuple[Constraints, int, Constraints] | None = None  # (given, horizon, prepared)
 
@@ -231,11 +232,28 @@ def _flag(value: bool) -> Array:
         return jnp.asarray(value)
 
 
-def _step(model, state: StreamState, cons: Constraints, observed, use_observed, kinematics, weights=None):
-    """One tick; ``weights``: the decoder packed for the compiled CPU step, or None (packed here)."""
+def _step(model, state: StreamState, cons: Constraints, observed, use_observed, kinematics, weights=None, *,
+          donated: bool = False):  # fmt: skip
+    """One tick; ``weights``: the decoder packed for the compiled CPU step, or None (packed here).
+
+    Past the last sample the state is kept. Where the compiled step runs on a donated state,
+    by the step's own "no step" position and a select of each small array: under a conditional
+    XLA copied the cache twice per tick (beam 25 with obstacles ~5 % slower, measured). On a
+    state that is not donated that form was ~23 % slower (benchmarks/RESULTS.md, session 21), so
+    there the conditional stays."""
     norm = model.normalizer
     horizon = capacity(state.cache)  # capacity = horizon
     done = state.step >= horizon - 1  # past the last sample: keep the state, return the goal
+    if state.kernel and donated:
+        new, setpoint = _advance_stream(model, state, cons, observed, use_observed, kinematics, horizon, weights, done)
+        keep = lambda old, new: jnp.where(done, old, new)  # noqa: E731
+        kept = StreamState(
+            cache=new.cache, pending=keep(state.pending, new.pending), previous=keep(state.previous, new.previous),
+            score=keep(state.score, new.score), step=keep(state.step, new.step), draws=state.draws, goal=state.goal,
+            temperature=state.temperature, feasible=keep(state.feasible, new.feasible), beams=state.beams,
+            kernel=state.kernel,
+        )  # fmt: skip
+        return kept, keep(norm.decode(state.goal), setpoint)
     # one conditional rather than a select of every state array (fewer ops per control tick)
     return jax.lax.cond(
         done,
@@ -245,7 +263,7 @@ def _step(model, state: StreamState, cons: Constraints, observed, use_observed, 
 
 
 def _advance_stream(model, state: StreamState, cons: Constraints, observed, use_observed, kinematics, horizon: int,
-                    weights=None):  # fmt: skip
+                    weights=None, skip=None):  # fmt: skip
     norm, decoder, R = model.normalizer, model.cvae.decoder, state.beams
     ncons = _normalised(cons, norm.mean, norm.scale)
     token = jnp.where(use_observed, norm.encode(observed), state.pending)
@@ -253,7 +271,7 @@ def _advance_stream(model, state: StreamState, cons: Constraints, observed, use_
     if state.kernel:  # the compiled CPU step, which reads its dims off the input-major form
         decoder = input_major(decoder)
         cache = cache._replace(weights=pack_decoder(decoder) if weights is None else weights)
-    cache, mean, std = decode_beams(decoder, cache, token[None])  # one history: one "beam"
+    cache, mean, std = decode_beams(decoder, cache, token[None], skip=skip)  # one history: one "beam"
     cache, mean, std = cache._replace(weights=None), mean[0], std[0]
     j = state.step  # 0-based index of the sample to generate (x_t = token at index j - 1)
     u = state.draws[jnp.minimum(j - 1, state.draws.shape[0] - 1)][None]  # (1 beam, R candidates, d)

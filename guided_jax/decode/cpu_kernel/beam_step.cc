@@ -12,7 +12,8 @@
 //   parent (B,) s32       beam b continues from beam parent[b]
 //   ancestors (B, S) s32  beam b's position s is cache row ancestors[b, s] (before the parent gather)
 //   goal (d,) f32
-//   step (2,) s32         position p written by this step (the cache holds 0 .. p-1), time index
+//   step (2,) s32         position p written by this step (the cache holds 0 .. p-1; -1: no step,
+//                         the cache kept, the ancestors copied, mean 0 and std 1), time index
 //   context_out (L, D) f32         one latent: each layer's cross-attention output
 //   context_keys (L, H, dh, K) f32    several latents: the keys onto z (latent index last)
 //   context_values (L, H, K, dh) f32  and their values (latent index first: cache._kernel_layout)
@@ -745,7 +746,7 @@ ffi::Error BeamStepImpl(ffi::AnyBuffer weights, ffi::AnyBuffer token, ffi::AnyBu
     }
     weights_of[n] = static_cast<int64_t>(problem_weights.size()) - 1;
     const int32_t* st = step.typed_data<int32_t>() + batch.offset(step.dimensions(), 2, n);
-    if (st[0] < 0 || st[0] >= S || st[1] < 0 || st[1] >= m.max_horizon)
+    if (st[0] < -1 || st[0] >= S || st[1] < 0 || st[1] >= m.max_horizon)
       return ffi::Error::InvalidArgument("beam_step: position or time index out of range");
   }
   // Work items: whole problems where there are at least as many as threads, else each problem's
@@ -759,6 +760,14 @@ ffi::Error BeamStepImpl(ffi::AnyBuffer weights, ffi::AnyBuffer token, ffi::AnyBu
     int64_t at[11];
     batch_offsets(batch, inputs, n, at);
     const int32_t* st = step.typed_data<int32_t>() + at[6];
+    if (st[0] < 0) {  // no step (a stream past its end): the cache kept, the ancestors copied
+      const int32_t* from = ancestors.typed_data<int32_t>() + at[4];
+      int32_t* to = ancestors_out->typed_data<int32_t>() + n * B * S;
+      std::copy(from + first * S, from + last * S, to + first * S);
+      std::fill(mean->typed_data<float>() + (n * B + first) * d, mean->typed_data<float>() + (n * B + last) * d, 0.0f);
+      std::fill(std_out->typed_data<float>() + (n * B + first) * d, std_out->typed_data<float>() + (n * B + last) * d, 1.0f);
+      return;
+    }
     thread_local Scratch scratch;
     scratch.reserve(m);
     const FlushDenormals flush;  // per thread: the pool's threads have their own MXCSR
