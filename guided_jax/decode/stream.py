@@ -238,9 +238,9 @@ def _step(model, state: StreamState, cons: Constraints, observed, use_observed, 
 
     Past the last sample the state is kept. Where the compiled step runs on a donated state,
     by the step's own "no step" position and a select of each small array: under a conditional
-    XLA copied the cache twice per tick (beam 25 with obstacles ~5 % slower, measured). On a
-    state that is not donated that form was ~23 % slower (benchmarks/RESULTS.md, session 21), so
-    there the conditional stays."""
+    XLA copied the cache twice per tick (beam 25 with obstacles 4-5 % faster without it,
+    measured). On a state that is not donated that form was no faster (up to 23 % slower:
+    benchmarks/RESULTS.md, session 21), so there the conditional stays."""
     norm = model.normalizer
     horizon = capacity(state.cache)  # capacity = horizon
     done = state.step >= horizon - 1  # past the last sample: keep the state, return the goal
