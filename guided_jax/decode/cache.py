@@ -26,7 +26,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from guided_jax.model.attention import NEG_INF, ResidualAttention, input_major
 from guided_jax.model.cvae import Decoder
@@ -331,10 +331,12 @@ def select_beams(cache: DecoderCache, parent: Int[Array, " B"]) -> DecoderCache:
 
 def decode_beams(
     decoder: Decoder, cache: DecoderCache, tokens: Float[Array, "B d"], parent: Int[Array, " B"] | None = None,
-    skip=None,
-) -> tuple[DecoderCache, Float[Array, "B d"], Float[Array, "B d"]]:
+    skip: Bool[Array, ""] | None = None,
+) -> tuple[DecoderCache, Float[Array, "B d"], Float[Array, "B d"]]:  # fmt: skip
     """:func:`decode_step` of every beam of a :func:`tile_beams` cache at once; with ``parent``,
-    beam b first continues from beam ``parent[b]`` (``select_beams`` fused into the cache writes)."""
+    beam b first continues from beam ``parent[b]`` (``select_beams`` fused into the cache writes).
+    ``skip`` (the compiled CPU step's layout only): where true, no step (the cache kept; mean 0,
+    std 1), without a conditional around the call."""
     if _single(cache):
         cache, mean, std = decode_step(decoder, cache, tokens[0])
         return cache, mean[None], std[None]

@@ -619,7 +619,7 @@ void attend_layer(const Attention& a, const float* q, const float* own, float* s
 void beam_step(const Dims& m, const Weights& w, const float* token, const float* previous, const int32_t* parent,
                const int32_t* ancestors, const float* goal, int64_t p, int64_t time, const float* context_out,
                const float* context_keys, const float* context_values, const float* cache, float* mean,
-               float* std_out, int32_t* ancestors_out, float* new_kv, int64_t first, int64_t count, Scratch& s) {
+               float* std_out, int32_t* ancestors_out, float* cache_at_p, int64_t first, int64_t count, Scratch& s) {
   const int64_t B = m.beams, S = m.capacity, d = m.data_dim, D = m.dim, H = m.heads, dh = m.head_dim;
   const int64_t n = count;  // rows of the scratch buffers: row r is beam first + r
   const float scale = 1.0f / std::sqrt(static_cast<float>(dh));
@@ -655,8 +655,8 @@ void beam_step(const Dims& m, const Weights& w, const float* token, const float*
     dense(x, n, D, sa.w_in, sa.b_in, D, s.q.data());
     dense(x, n, D, sa.w_kv, sa.b_kv, 2 * D, s.kv.data());
     for (int64_t r = 0; r < n; ++r) {
-      std::memcpy(new_kv + ((l * 2 + 0) * B + first + r) * D, s.kv.data() + r * 2 * D, D * sizeof(float));
-      std::memcpy(new_kv + ((l * 2 + 1) * B + first + r) * D, s.kv.data() + r * 2 * D + D, D * sizeof(float));
+      std::memcpy(cache_at_p + ((l * 2 + 0) * B + first + r) * D, s.kv.data() + r * 2 * D, D * sizeof(float));
+      std::memcpy(cache_at_p + ((l * 2 + 1) * B + first + r) * D, s.kv.data() + r * 2 * D + D, D * sizeof(float));
     }
     for (int64_t i = 0; i < n * D; ++i) s.q[i] *= scale;
     const Attention attention{B, H, dh, S, p, row_stride, cache + l * 2 * B * D, ancestors_out, first, n,
@@ -732,6 +732,8 @@ ffi::Error BeamStepImpl(ffi::AnyBuffer weights, ffi::AnyBuffer token, ffi::AnyBu
   const auto cdims = cache.dimensions();  // updated in place: one cache per problem
   for (size_t a = 0; a < batch.shape.size(); ++a)
     if (cdims[a] != batch.shape[a]) return ffi::Error::InvalidArgument("beam_step: the cache must be batched like the results");
+  if (cache_out->untyped_data() != cache.untyped_data())  // not aliased (the caller's alias asks XLA to): copied
+    std::memcpy(cache_out->untyped_data(), cache.untyped_data(), batch.count * S * L * 2 * B * D * sizeof(float));
   // the weights of each problem (read once where they are not batched, the usual vmap) and
   // every problem's position, checked before any work starts
   std::vector<Weights> problem_weights;
