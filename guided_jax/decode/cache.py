@@ -354,15 +354,13 @@ def _kernel_step(decoder: Decoder, cache: DecoderCache, tokens, parent, skip=Non
 
     p = cache.length
     parent = jnp.arange(tokens.shape[0]) if parent is None else parent
-    position = p if skip is None else jnp.where(skip, -1, p)
+    unless_skipped = (lambda kept, new: new) if skip is None else (lambda kept, new: jnp.where(skip, kept, new))  # noqa: E731
     mean, std, ancestors, kv = beam_step(
-        decoder, cache.weights, tokens, cache.previous, parent, cache.ancestors, cache.goal, position,
-        jnp.maximum(p - 1, 0), cache.context_out, cache.context_keys, cache.context_values, cache.keys[0],
+        decoder, cache.weights, tokens, cache.previous, parent, cache.ancestors, cache.goal, unless_skipped(-1, p),
+        p - 1, cache.context_out, cache.context_keys, cache.context_values, cache.keys[0],
     )  # fmt: skip
-    if skip is not None:
-        return cache._replace(keys=(kv,), length=jnp.where(skip, p, p + 1), ancestors=ancestors,
-                              previous=jnp.where(skip, cache.previous, tokens)), mean, std  # fmt: skip
-    return cache._replace(keys=(kv,), length=p + 1, previous=tokens, ancestors=ancestors), mean, std
+    length, previous = unless_skipped(p, p + 1), unless_skipped(cache.previous, tokens)
+    return cache._replace(keys=(kv,), length=length, previous=previous, ancestors=ancestors), mean, std
 
 
 def mean_path(

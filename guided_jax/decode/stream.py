@@ -25,7 +25,7 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from guided_jax.decode.beam import score_draws, step_draws
 from guided_jax.decode.cache import DecoderCache, capacity, decode_beams, init_cache, single_history
-from guided_jax.decode.constraints import Constraints, as_constraints
+from guided_jax.decode.constraints import Constraints, _is_concrete, as_constraints
 from guided_jax.decode.cpu_kernel import pack_decoder
 from guided_jax.decode.generate import (
     _check_key,
@@ -146,7 +146,7 @@ def _packed_weights(model: TrajectoryModel) -> Array | None:
     decoder, last = model.cvae.decoder, _last_packed  # read once: another thread may replace it
     if last is not None and last[0]() is decoder:  # concrete when kept, so still
         return last[1]
-    if any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves(decoder)):
+    if not _is_concrete(*jax.tree.leaves(decoder)):
         return None
     packed = pack_decoder(decoder)
     _last_packed = (weakref.ref(decoder, _forget_packed), packed)
@@ -177,7 +177,7 @@ class StreamStepper:
     """
 
     def __init__(self, model: TrajectoryModel, *, joint_limits: bool = True, donate_state: bool = False):
-        if any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves(model)):
+        if not _is_concrete(*jax.tree.leaves(model)):
             raise ValueError("StreamStepper needs a concrete model; under a trace call stream_step instead")
         if not isinstance(donate_state, bool):
             raise ValueError(f"donate_state must be True or False, got {donate_state!r}")
@@ -247,12 +247,8 @@ def _step(model, state: StreamState, cons: Constraints, observed, use_observed, 
     if state.kernel and donated:
         new, setpoint = _advance_stream(model, state, cons, observed, use_observed, kinematics, horizon, weights, done)
         keep = lambda old, new: jnp.where(done, old, new)  # noqa: E731
-        kept = StreamState(
-            cache=new.cache, pending=keep(state.pending, new.pending), previous=keep(state.previous, new.previous),
-            score=keep(state.score, new.score), step=keep(state.step, new.step), draws=state.draws, goal=state.goal,
-            temperature=state.temperature, feasible=keep(state.feasible, new.feasible), beams=state.beams,
-            kernel=state.kernel,
-        )  # fmt: skip
+        # the cache is the step's own (kept by it when done): selecting it from itself folds away
+        kept = jax.tree.map(keep, eqx.tree_at(lambda s: s.cache, state, new.cache), new)
         return kept, keep(norm.decode(state.goal), setpoint)
     # one conditional rather than a select of every state array (fewer ops per control tick)
     return jax.lax.cond(

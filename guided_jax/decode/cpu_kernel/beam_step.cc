@@ -732,8 +732,8 @@ ffi::Error BeamStepImpl(ffi::AnyBuffer weights, ffi::AnyBuffer token, ffi::AnyBu
   const auto cdims = cache.dimensions();  // updated in place: one cache per problem
   for (size_t a = 0; a < batch.shape.size(); ++a)
     if (cdims[a] != batch.shape[a]) return ffi::Error::InvalidArgument("beam_step: the cache must be batched like the results");
-  if (cache_out->untyped_data() != cache.untyped_data())  // not aliased (the caller's alias asks XLA to): copied
-    std::memcpy(cache_out->untyped_data(), cache.untyped_data(), batch.count * S * L * 2 * B * D * sizeof(float));
+  if (cache_out->untyped_data() != cache.untyped_data())
+    return ffi::Error::InvalidArgument("beam_step: the cache result must alias the cache (input_output_aliases)");
   // the weights of each problem (read once where they are not batched, the usual vmap) and
   // every problem's position, checked before any work starts
   std::vector<Weights> problem_weights;
