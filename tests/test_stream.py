@@ -1,5 +1,7 @@
 """Streaming: the same trajectory as generate(), measured feedback, changing constraints."""
 
+import warnings
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -8,7 +10,7 @@ import pytest
 from helpers import untrained_ee_model
 
 import guided_jax as gj
-from guided_jax.decode import Constraints, generate, stream_init, stream_step
+from guided_jax.decode import Constraints, cpu_kernel, generate, regions, stream, stream_init, stream_step
 
 H = 12
 
@@ -142,3 +144,58 @@ def test_steps_past_the_end_return_the_goal_and_keep_the_state(model):
         given, setpoint = donating(given, None)
         np.testing.assert_allclose(setpoint, goal, rtol=1e-6, atol=1e-6)
         assert same(given, state)
+
+
+def _streamed_by_stepper(m, start, goal, cons, donate: bool):
+    step = gj.StreamStepper(m, donate_state=donate)
+    state = stream_init(m, start, goal, key=jax.random.key(7), beam_size=4, horizon=H)
+    points = []
+    for _ in range(H - 1):
+        state, setpoint = step(state, cons)
+        points.append(np.asarray(setpoint))
+    return step, state, np.stack(points)
+
+
+@pytest.mark.skipif(not regions.regions_available(), reason="one-kernel regions are a CPU feature")
+def test_the_ticks_scoring_runs_as_one_kernel_with_the_same_setpoints(model, monkeypatch):
+    """By default an end-effector model's tick scores its candidates in one XLA kernel (a call
+    tagged ``xla_cpu_small_call`` in the compiled program), with the setpoints of the plain tick."""
+    m, data = model
+    start, goal = jnp.asarray(data.ee[5, 0]), jnp.asarray(data.ee[5, -1])
+    near, via = np.asarray(data.ee[5, 5]), np.asarray(data.ee[5, 6])
+    cons = Constraints.create(3, velocity=(-0.08, 0.08), obstacle_centers=[near], obstacle_radii=0.02, via_times=[6],
+                              via_positions=[via])  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no fallback
+        fused, state, with_region = _streamed_by_stepper(m, start, goal, cons, donate=True)
+    assert fused.regions
+    args = (state, fused._checked[2], *stream._observation(None, 3), None)
+    assert 'xla_cpu_small_call="true"' in fused._step.lower(*args).compile().as_text()
+    monkeypatch.setattr(stream, "REGIONS", False)
+    plain, _, without = _streamed_by_stepper(m, start, goal, cons, donate=True)
+    assert not plain.regions
+    np.testing.assert_allclose(with_region, without, rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.skipif(not (regions.regions_available() and cpu_kernel.available()), reason="needs the CPU kernels")
+def test_a_tick_that_does_not_compile_with_its_region_falls_back(model, monkeypatch):
+    """A region that XLA cannot compile (here: the compiled CPU kernels let into it) is dropped
+    with a warning, by the stepper and by stream_step, and the state given survives (donated too)."""
+    m, data = model
+    start, goal = jnp.asarray(data.ee[6, 0]), jnp.asarray(data.ee[6, -1])
+    cons = Constraints.create(3, obstacle_centers=[list(np.asarray(data.ee[6, 5]))], obstacle_radii=0.02)
+    monkeypatch.setattr(stream, "REGIONS", False)
+    _, _, expected = _streamed_by_stepper(m, start, goal, cons, donate=True)
+    state = stream_init(m, start, goal, key=jax.random.key(7), beam_size=5, horizon=H)  # a beam size not yet traced
+    _, expected_plain = stream_step(m, state, cons)
+    monkeypatch.setattr(stream, "REGIONS", True)
+    monkeypatch.setattr(regions, "tracing", lambda: False)  # custom calls then go into the region
+    monkeypatch.setattr(stream, "_regions_failed", False)
+    with pytest.warns(UserWarning, match="one-kernel region"):
+        fell_back, _, streamed = _streamed_by_stepper(m, start, goal, cons, donate=True)
+    assert not fell_back.regions
+    np.testing.assert_allclose(streamed, expected, rtol=1e-6, atol=1e-7)
+    with pytest.warns(UserWarning, match="one-kernel region"):
+        _, setpoint = stream_step(m, state, cons)
+    assert stream._regions_failed
+    np.testing.assert_allclose(setpoint, expected_plain, rtol=1e-6, atol=1e-7)

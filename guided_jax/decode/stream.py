@@ -13,7 +13,9 @@ minus obstacle penalty), the best one sent. The state holds that one history (no
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import warnings
 import weakref
 from collections.abc import Sequence
 
@@ -37,6 +39,7 @@ from guided_jax.decode.generate import (
     _within_jit,
     latent,
 )
+from guided_jax.decode.regions import one_kernel, region_unsupported, regions_available
 from guided_jax.model.attention import input_major
 from guided_jax.model.trained import TrajectoryModel
 
@@ -131,7 +134,18 @@ def stream_step(
     observed, use_observed = _observation(observed, d)
     kinematics = _robot_kinematics(model.robot) if model.space == "joint" else None
     weights = _packed_weights(model) if state.kernel else None
-    return _step_jit(model, state, constraints, observed, use_observed, kinematics, weights)
+    args = (model, state, constraints, observed, use_observed, kinematics, weights)
+    if not (_regions_wanted(model) and _is_concrete(state.step)):  # under a trace, no fallback: no regions
+        return _step_jit(*args)
+    try:
+        return _step_jit(*args, regions=True)
+    except jax.errors.JaxRuntimeError as error:
+        if not region_unsupported(error):
+            raise
+        global _regions_failed
+        _regions_failed = True
+        _warn_no_regions(error)
+        return _step_jit(*args)
 
 
 _last_packed: tuple | None = None  # (weak reference to a decoder, its packed weights)
@@ -181,11 +195,15 @@ class StreamStepper:
             raise ValueError("StreamStepper needs a concrete model; under a trace call stream_step instead")
         if not isinstance(donate_state, bool):
             raise ValueError(f"donate_state must be True or False, got {donate_state!r}")
-        self.model, self.joint_limits = model, joint_limits
-        self._step = jax.jit(functools.partial(_step, model, donated=donate_state),
-                             donate_argnums=(0,) if donate_state else ())  # fmt: skip
+        self.model, self.joint_limits, self.donate_state = model, joint_limits, donate_state
+        self.regions = _regions_wanted(model)  # False after a program failed to compile with them
+        self._step = self._program(self.regions)
         self._kinematics = _robot_kinematics(model.robot) if model.space == "joint" else None
         self._checked: tuple[Constraints, int, Constraints] | None = None  # (given, horizon, prepared)
+
+    def _program(self, regions: bool):
+        step = functools.partial(_step, self.model, donated=self.donate_state, regions=regions)
+        return jax.jit(step, donate_argnums=(0,) if self.donate_state else ())
 
     def __call__(self, state: StreamState, constraints: Constraints | Sequence | None = None, observed=None):
         m = self.model
@@ -199,7 +217,37 @@ class StreamStepper:
             if isinstance(constraints, Constraints):
                 self._checked = (constraints, horizon, prepared)
         observed, use_observed = _observation(observed, d)
-        return self._step(state, prepared, observed, use_observed, self._kinematics)
+        args = (state, prepared, observed, use_observed, self._kinematics)
+        try:
+            return self._step(*args)
+        except jax.errors.JaxRuntimeError as error:  # raised by the compiler, before the state is donated
+            if not (self.regions and region_unsupported(error)):
+                raise
+            _warn_no_regions(error)
+            self.regions, self._step = False, self._program(False)
+            return self._step(*args)
+
+
+# The candidates' scoring of a tick as one CPU kernel (``decode.regions``), not ~40 XLA thunks:
+# beam 25 with 3 spheres 112-138 against 212-231 µs per tick on this CPU with synchronous dispatch
+# (benchmarks/RESULTS.md, session 22). None (the default): on CPUs, for end-effector models (the
+# one-kernel emitter cannot compile a joint-space model's kinematics of 25 candidates); True: for
+# every model; False: off. Read when a stepper is made and when stream_step traces a tick; where
+# a tick does not compile with it, the stepper (stream_step: the process) goes on without, warned.
+REGIONS: bool | None = None
+_regions_failed = False  # stream_step's tick failed to compile with regions once
+
+
+def _regions_wanted(model: TrajectoryModel) -> bool:
+    if REGIONS is False or _regions_failed or not regions_available():
+        return False
+    return bool(REGIONS) or model.space == "ee"
+
+
+def _warn_no_regions(error: Exception) -> None:
+    first_line = str(error).strip().splitlines()[0][:200]
+    warnings.warn(f"the streaming tick does not compile with its one-kernel region ({first_line}); it runs "
+                  "without (slower per tick)", stacklevel=3)  # fmt: skip
 
 
 def _observation(observed, d: int):
@@ -233,8 +281,9 @@ def _flag(value: bool) -> Array:
 
 
 def _step(model, state: StreamState, cons: Constraints, observed, use_observed, kinematics, weights=None, *,
-          donated: bool = False):  # fmt: skip
-    """One tick; ``weights``: the decoder packed for the compiled CPU step, or None (packed here).
+          donated: bool = False, regions: bool = False):  # fmt: skip
+    """One tick; ``weights``: the decoder packed for the compiled CPU step, or None (packed here);
+    ``regions``: the candidates' scoring as one kernel (``decode.regions``, CPU only).
 
     Past the last sample the state is kept. Where the compiled step runs on a donated state,
     by the step's own "no step" position and a select of each small array: under a conditional
@@ -245,7 +294,9 @@ def _step(model, state: StreamState, cons: Constraints, observed, use_observed, 
     horizon = capacity(state.cache)  # capacity = horizon
     done = state.step >= horizon - 1  # past the last sample: keep the state, return the goal
     if state.kernel and donated:
-        new, setpoint = _advance_stream(model, state, cons, observed, use_observed, kinematics, horizon, weights, done)
+        new, setpoint = _advance_stream(
+            model, state, cons, observed, use_observed, kinematics, horizon, weights, done, regions
+        )
         keep = lambda old, new: jnp.where(done, old, new)  # noqa: E731
         # the cache is the step's own (kept by it when done): selecting it from itself folds away
         kept = jax.tree.map(keep, eqx.tree_at(lambda s: s.cache, state, new.cache), new)
@@ -254,35 +305,47 @@ def _step(model, state: StreamState, cons: Constraints, observed, use_observed, 
     return jax.lax.cond(
         done,
         lambda: (state, norm.decode(state.goal)),
-        lambda: _advance_stream(model, state, cons, observed, use_observed, kinematics, horizon, weights),
+        lambda: _advance_stream(
+            model, state, cons, observed, use_observed, kinematics, horizon, weights, regions=regions
+        ),
     )
 
 
 def _advance_stream(model, state: StreamState, cons: Constraints, observed, use_observed, kinematics, horizon: int,
-                    weights=None, skip=None):  # fmt: skip
-    norm, decoder, R = model.normalizer, model.cvae.decoder, state.beams
-    ncons = _normalised(cons, norm.mean, norm.scale)
+                    weights=None, skip=None, regions: bool = False):  # fmt: skip
+    norm, decoder = model.normalizer, model.cvae.decoder
     token = jnp.where(use_observed, norm.encode(observed), state.pending)
     cache = state.cache
     if state.kernel:  # the compiled CPU step, which reads its dims off the input-major form
         decoder = input_major(decoder)
         cache = cache._replace(weights=pack_decoder(decoder) if weights is None else weights)
     cache, mean, std = decode_beams(decoder, cache, token[None], skip=skip)  # one history: one "beam"
-    cache, mean, std = cache._replace(weights=None), mean[0], std[0]
-    j = state.step  # 0-based index of the sample to generate (x_t = token at index j - 1)
-    u = state.draws[jnp.minimum(j - 1, state.draws.shape[0] - 1)][None]  # (1 beam, R candidates, d)
+    choose = functools.partial(_best_candidate, model, kinematics, horizon)
+    small = (state.previous, state.score, state.step, state.draws, state.goal, state.temperature, state.feasible)
+    if regions:
+        x, score, feasible, setpoint = one_kernel(choose, mean[0], std[0], token, small, cons)
+    else:
+        x, score, feasible, setpoint = choose(mean[0], std[0], token, small, cons)
+    new = dataclasses.replace(state, cache=cache._replace(weights=None), pending=x, previous=token, score=score,
+                              step=state.step + 1, feasible=feasible)  # fmt: skip
+    return new, setpoint
+
+
+def _best_candidate(model, kinematics, horizon: int, mean, std, token, small, cons: Constraints):
+    """The tick's ``beams`` candidates of sample ``step`` from the predictive ``mean``/``std`` (d,)
+    after ``token``, scored as beam search scores them; the best one (normalised), its total
+    score, whether the history is still feasible, and the setpoint (physical)."""
+    previous, score, j, draws, goal, temperature, feasible = small  # j: 0-based index of the sample
+    norm = model.normalizer
+    ncons = _normalised(cons, norm.mean, norm.scale)
+    u = draws[jnp.minimum(j - 1, draws.shape[0] - 1)][None]  # (1 beam, R candidates, d)
     cand, ok, _, total = score_draws(
-        u, mean[None], std[None], token[None], state.previous[None], state.score[None], j, ncons, cons, norm,
-        state.temperature, kinematics, goal=state.goal, horizon=horizon,
+        u, mean[None], std[None], token[None], previous[None], score[None], j, ncons, cons, norm, temperature,
+        kinematics, goal=goal, horizon=horizon,
     )  # fmt: skip
     best = jnp.argmax(total[0])
     x = cand[0, best]
-    new = StreamState(
-        cache=cache, pending=x, previous=token, score=total[0, best], step=j + 1, draws=state.draws,
-        goal=state.goal, temperature=state.temperature, feasible=state.feasible & ok[0, best], beams=R,
-        kernel=state.kernel,
-    )  # fmt: skip
-    return new, norm.decode(x)
+    return x, total[0, best], feasible & ok[0, best], norm.decode(x)
 
 
-_step_jit = jax.jit(_step)
+_step_jit = jax.jit(_step, static_argnames=("regions",))

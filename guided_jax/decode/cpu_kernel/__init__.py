@@ -125,7 +125,12 @@ def available() -> bool:
 
 def switched_on(switch: bool | None, name: str) -> bool:
     """What a module's kernel switch ``name`` means now: None, on CPUs where the kernel builds;
-    True, on (an error where it cannot be built); False, off."""
+    True, on (an error where it cannot be built); False, off. Off, whatever the switch, while a
+    one-kernel region is traced (``decode.regions``: no custom calls go in one)."""
+    from guided_jax.decode import regions
+
+    if regions.tracing():
+        return False
     if switch is None:
         return jax.default_backend() == "cpu" and available()
     if switch and not available():
