@@ -13,8 +13,12 @@ over a batch of many rows: joint-space kinematics of 25 candidates fails with "F
 implemented on CPU") nor custom calls: :func:`tracing` is True while a region is traced, and the
 compiled CPU kernels (``cpu_kernel.switched_on``) are off inside it. So a caller compiles with
 regions where they are known to work, and falls back to the plain program when compilation
-fails (:func:`region_unsupported`). Regions are a CPU-only optimisation: :func:`regions_available` is False on
-other backends and on jax versions without ``set_xla_metadata``'s value form.
+fails (:func:`region_unsupported`). Some of the emitter's own checks abort the process instead
+of raising: a region with an operand that XLA folds to a constant did (a penalty folded to zeros
+without spheres). So a region should take only values known at run time alone (the program's
+arguments, a custom call's outputs); the streaming tick's one region compiled in all 108
+configurations swept in benchmarks/RESULTS.md (session 22). Regions are a CPU-only optimisation:
+:func:`regions_available` is False on other backends and before jaxlib 0.10, the version measured.
 """
 
 from __future__ import annotations
@@ -26,9 +30,14 @@ import jax
 _state = threading.local()  # depth: regions being traced by this thread
 
 
+MIN_JAXLIB = (0, 10)  # the versions measured (0.10.2): older XLAs may emit or check regions otherwise
+
+
 def regions_available() -> bool:
-    """Whether :func:`one_kernel` can tag a region here: a CPU backend and a jax that has it."""
-    if jax.default_backend() != "cpu":
+    """Whether :func:`one_kernel` can tag a region here: a CPU backend and jaxlib >= 0.10."""
+    import jaxlib
+
+    if jax.default_backend() != "cpu" or tuple(int(p) for p in jaxlib.__version__.split(".")[:2]) < MIN_JAXLIB:
         return False
     try:
         from jax._src.xla_metadata import xla_metadata_value_p  # noqa: F401  (the value form's primitive)
