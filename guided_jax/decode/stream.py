@@ -229,11 +229,12 @@ class StreamStepper:
 
 
 # The candidates' scoring of a tick as one CPU kernel (``decode.regions``), not ~40 XLA thunks:
-# beam 25 with 3 spheres 112-138 against 212-231 µs per tick on this CPU with synchronous dispatch
-# (benchmarks/RESULTS.md, session 22). None (the default): on CPUs, for end-effector models (the
-# one-kernel emitter cannot compile a joint-space model's kinematics of 25 candidates); True: for
-# every model; False: off. Read when a stepper is made and when stream_step traces a tick; where
-# a tick does not compile with it, the stepper (stream_step: the process) goes on without, warned.
+# beam 25 with 3 spheres, donated, width 64: 0.096-0.098 against 0.189-0.200 ms per tick on this
+# CPU with synchronous dispatch (benchmarks/decode.py; benchmarks/RESULTS.md, session 22). None
+# (the default): on CPUs, for end-effector models (the one-kernel emitter cannot compile a
+# joint-space model's kinematics of 25 candidates); True: for every model; False: off. Read when a
+# stepper is made and when stream_step traces a tick; where a tick does not compile with it, the
+# stepper (stream_step: the process) goes on without, warned.
 REGIONS: bool | None = None
 _regions_failed = False  # stream_step's tick failed to compile with regions once
 
