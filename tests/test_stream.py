@@ -199,3 +199,23 @@ def test_a_tick_that_does_not_compile_with_its_region_falls_back(model, monkeypa
         _, setpoint = stream_step(m, state, cons)
     assert stream._regions_failed
     np.testing.assert_allclose(setpoint, expected_plain, rtol=1e-6, atol=1e-7)
+
+
+def test_regions_follow_their_switch_the_model_space_and_the_jaxlib(model, monkeypatch):
+    """Regions by default for end-effector models only; REGIONS=False turns them off, True on for
+    any model; never before jaxlib 0.10 or off the CPU."""
+    import types
+
+    import jaxlib
+
+    m, _ = model
+    joint = types.SimpleNamespace(space="joint")  # only the space is read
+    on_cpu = jax.default_backend() == "cpu"
+    assert stream._regions_wanted(m) is on_cpu and not stream._regions_wanted(joint)
+    monkeypatch.setattr(stream, "REGIONS", True)
+    assert stream._regions_wanted(joint) is on_cpu
+    monkeypatch.setattr(stream, "REGIONS", False)
+    assert not stream._regions_wanted(m)
+    monkeypatch.setattr(stream, "REGIONS", None)
+    monkeypatch.setattr(jaxlib, "__version__", "0.9.2")
+    assert not regions.regions_available() and not stream._regions_wanted(m)
