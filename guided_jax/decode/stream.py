@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 import warnings
 import weakref
 from collections.abc import Sequence
@@ -234,8 +235,9 @@ class StreamStepper:
 # (the default): on CPUs, for end-effector models (the one-kernel emitter cannot compile a
 # joint-space model's kinematics of 25 candidates); True: for every model; False: off. Read when a
 # stepper is made and when stream_step traces a tick; where a tick does not compile with it, the
-# stepper (stream_step: the process) goes on without, warned.
-REGIONS: bool | None = None
+# stepper (stream_step: the process) goes on without, warned. GUIDED_JAX_REGIONS=0 in the environment
+# sets it False.
+REGIONS: bool | None = False if os.environ.get("GUIDED_JAX_REGIONS", "1").strip() == "0" else None
 _regions_failed = False  # stream_step's tick failed to compile with regions once
 
 
