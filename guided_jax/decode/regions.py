@@ -23,6 +23,7 @@ configurations swept in benchmarks/RESULTS.md (session 22). Regions are a CPU-on
 
 from __future__ import annotations
 
+import functools
 import threading
 
 import jax
@@ -37,7 +38,12 @@ def regions_available() -> bool:
     """Whether :func:`one_kernel` can tag a region here: a CPU backend and jaxlib >= 0.10."""
     import jaxlib
 
-    if jax.default_backend() != "cpu" or tuple(int(p) for p in jaxlib.__version__.split(".")[:2]) < MIN_JAXLIB:
+    return jax.default_backend() == "cpu" and _jaxlib_supports(jaxlib.__version__)
+
+
+@functools.cache
+def _jaxlib_supports(version: str) -> bool:  # once per version: read on every plain stream_step
+    if tuple(int(p) for p in version.split(".")[:2]) < MIN_JAXLIB:
         return False
     try:
         from jax._src.xla_metadata import xla_metadata_value_p  # noqa: F401  (the value form's primitive)
@@ -65,6 +71,20 @@ def one_kernel(f, *args):
     out = jax.jit(region, inline=False)(*args)  # a call of its own (jit inlines otherwise)
     tag = lambda x: set_xla_metadata(x, inlineable="false", xla_cpu_small_call="true")  # noqa: E731  (on the call)
     return jax.tree.map(tag, out)
+
+
+def with_region_fallback(wanted: bool, run, give_up):
+    """``run(True)`` (the program with its regions) where ``wanted``, else ``run(False)``; where the
+    former does not compile (:func:`region_unsupported`), ``give_up(error)`` (the caller warns and
+    remembers), then ``run(False)``. XLA refuses while compiling, before any donated input is used."""
+    if wanted:
+        try:
+            return run(True)
+        except jax.errors.JaxRuntimeError as error:
+            if not region_unsupported(error):
+                raise
+            give_up(error)
+    return run(False)
 
 
 def region_unsupported(error: Exception) -> bool:

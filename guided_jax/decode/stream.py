@@ -40,7 +40,7 @@ from guided_jax.decode.generate import (
     _within_jit,
     latent,
 )
-from guided_jax.decode.regions import one_kernel, region_unsupported, regions_available
+from guided_jax.decode.regions import one_kernel, regions_available, with_region_fallback
 from guided_jax.model.attention import input_major
 from guided_jax.model.trained import TrajectoryModel
 
@@ -136,17 +136,14 @@ def stream_step(
     kinematics = _robot_kinematics(model.robot) if model.space == "joint" else None
     weights = _packed_weights(model) if state.kernel else None
     args = (model, state, constraints, observed, use_observed, kinematics, weights)
-    if not (_regions_wanted(model) and _is_concrete(state.step)):  # under a trace, no fallback: no regions
-        return _step_jit(*args)
-    try:
-        return _step_jit(*args, regions=True)
-    except jax.errors.JaxRuntimeError as error:
-        if not region_unsupported(error):
-            raise
+
+    def give_up(error):
         global _regions_failed
         _regions_failed = True
         _warn_no_regions(error)
-        return _step_jit(*args)
+
+    wanted = _regions_wanted(model) and _is_concrete(state.step)  # under a trace, no fallback: no regions
+    return with_region_fallback(wanted, lambda regions: _step_jit(*args, regions=regions), give_up)
 
 
 _last_packed: tuple | None = None  # (weak reference to a decoder, its packed weights)
@@ -219,14 +216,11 @@ class StreamStepper:
                 self._checked = (constraints, horizon, prepared)
         observed, use_observed = _observation(observed, d)
         args = (state, prepared, observed, use_observed, self._kinematics)
-        try:
-            return self._step(*args)
-        except jax.errors.JaxRuntimeError as error:  # raised by the compiler, before the state is donated
-            if not (self.regions and region_unsupported(error)):
-                raise
-            _warn_no_regions(error)
-            self.regions, self._step = False, self._program(False)
-            return self._step(*args)
+        return with_region_fallback(self.regions, lambda _: self._step(*args), self._give_up_regions)
+
+    def _give_up_regions(self, error: Exception) -> None:
+        _warn_no_regions(error)
+        self.regions, self._step = False, self._program(False)
 
 
 # The candidates' scoring of a tick as one CPU kernel (``decode.regions``), not ~40 XLA thunks:
@@ -234,7 +228,7 @@ class StreamStepper:
 # CPU with synchronous dispatch (benchmarks/decode.py; benchmarks/RESULTS.md, session 22). None
 # (the default): on CPUs, for end-effector models (the one-kernel emitter cannot compile a
 # joint-space model's kinematics of 25 candidates); True: for every model; False: off. Read when a
-# stepper is made and when stream_step traces a tick; where a tick does not compile with it, the
+# stepper is made and by every stream_step call; where a tick does not compile with it, the
 # stepper (stream_step: the process) goes on without, warned. GUIDED_JAX_REGIONS=0 in the environment
 # sets it False.
 REGIONS: bool | None = False if os.environ.get("GUIDED_JAX_REGIONS", "1").strip() == "0" else None
@@ -249,8 +243,8 @@ def _regions_wanted(model: TrajectoryModel) -> bool:
 
 def _warn_no_regions(error: Exception) -> None:
     first_line = str(error).strip().splitlines()[0][:200]
-    warnings.warn(f"the streaming tick does not compile with its one-kernel region ({first_line}); it runs "
-                  "without (slower per tick)", stacklevel=3)  # fmt: skip
+    message = f"the streaming tick does not compile with its one-kernel region ({first_line}); it runs without"
+    warnings.warn(message + " (slower per tick)", stacklevel=5)  # at the caller of stream_step or the stepper
 
 
 def _observation(observed, d: int):
