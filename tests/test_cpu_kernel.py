@@ -39,10 +39,10 @@ def test_kernel_beam_steps_equal_the_xla_beam_steps(variant, monkeypatch):
     _compare_beam_steps(dataclasses.replace(tiny_config(3), **variant), 5, monkeypatch)
 
 
-@pytest.mark.parametrize("beams", [2, 3, 6, 7, 13])
+@pytest.mark.parametrize("beams", [2, 3, 6, 7, 13, 16, 25])
 def test_kernel_beam_steps_equal_the_xla_beam_steps_at_every_row_block(beams, monkeypatch):
-    """The dense products' row blocks of 2 to 6 rows (13 beams: 5 + 4 + 4; 7: 4 + 3) each
-    equal the XLA step."""
+    """The dense products' row blocks of 2 to 6 rows (13 beams: 5 + 4 + 4; 7: 4 + 3), or on AMX
+    tiles 16 rows at a time (16; 25: 16 + 9), each equal the XLA step."""
     config = dataclasses.replace(tiny_config(3), embed_dim=32, decoder_heads=4, num_latents=1, velocity_tokens=True)
     _compare_beam_steps(config, beams, monkeypatch)
 
@@ -66,6 +66,62 @@ def _compare_beam_steps(config, beams: int, monkeypatch):
     assert int(kernel.length) == horizon
     moved = select_beams(kernel, jnp.arange(beams)[::-1])
     np.testing.assert_array_equal(moved.ancestors, kernel.ancestors[::-1])
+
+
+def _tiny_decoder(embed_dim: int, seed: int):
+    from guided_jax.model.attention import input_major
+
+    config = dataclasses.replace(tiny_config(3), embed_dim=embed_dim, decoder_heads=4, num_latents=1, decoder_layers=2)
+    return input_major(init_model(config, space="ee", robot="panda", key=jax.random.key(seed)).cvae.decoder)
+
+
+@pytest.mark.skipif(not cpu_kernel.tiles_available(), reason="no AMX tiles on this CPU")
+def test_tile_blocks_hold_each_products_bfloat16_parts(monkeypatch):
+    """With tiles, the packed weights are the float32 ones, padded to 16 floats, then each
+    product's blocks: its bfloat16 high part (rounded to nearest even) and the remainder's, in
+    amx_dense.h's layout (unpacked here by numpy); vmapped over two decoders, each's own."""
+    decoder = _tiny_decoder(64, seed=0)
+    monkeypatch.setattr(cpu_kernel, "TILES", False)
+    plain = np.asarray(cpu_kernel.pack_decoder(decoder))
+    monkeypatch.setattr(cpu_kernel, "TILES", None)
+    packed = np.asarray(cpu_kernel.pack_decoder(decoder))
+    start = -(-plain.size // 16) * 16
+    np.testing.assert_array_equal(packed[: plain.size], plain)
+    np.testing.assert_array_equal(packed[plain.size : start], 0.0)
+    products = [decoder.embed.linear.weight]
+    for layer in decoder.layers:
+        sa, ca, mlp = layer.self_attention.attention, layer.cross_attention.attention, layer.mlp
+        products += [sa.query.weight, sa.key_value.weight, sa.out.weight, ca.query.weight, ca.out.weight]
+        products += [mlp.hidden.weight, mlp.out.weight]
+    products += [decoder.head.hidden.weight, decoder.head.out.weight]
+    tiled = [np.asarray(w) for w in products if w.shape[0] % 32 == 0 and w.shape[1] % 16 == 0]
+    assert len(tiled) == 2 * 7 + 1  # embed (9 features) and the head's output (6) have none
+    halves = packed[start:].view(np.uint16)
+    at = 0
+    for w in tiled:
+        inp, out = w.shape
+        blocks = halves[at : at + 2 * w.size].reshape(inp // 32, out // 16, 2, 16, 16, 2)  # kb, nb, part, kk, n, e
+        at += 2 * w.size
+        parts = blocks.transpose(2, 0, 3, 5, 1, 4).reshape(2, inp, out)  # part, (kb kk e), (nb n)
+        high, low = (np.left_shift(p.astype(np.uint32), 16).view(np.float32) for p in parts)
+        np.testing.assert_array_equal(high, np.asarray(jnp.asarray(w).astype(jnp.bfloat16).astype(jnp.float32)))
+        np.testing.assert_array_equal(low, np.asarray(jnp.asarray(w - high).astype(jnp.bfloat16).astype(jnp.float32)))
+        assert np.abs(low).max() > 0 and np.abs(high + low - w).max() <= 2.0**-16 * np.abs(w).max()
+    assert at == halves.size
+    other = _tiny_decoder(64, seed=1)
+    both = jax.tree.map(lambda *a: jnp.stack(a), decoder, other)
+    stacked = np.asarray(jax.vmap(cpu_kernel.pack_decoder)(both))
+    np.testing.assert_array_equal(stacked[0], packed)
+    np.testing.assert_array_equal(stacked[1], np.asarray(cpu_kernel.pack_decoder(other)))
+
+
+def test_tiles_switched_on_where_unavailable_is_an_error(monkeypatch):
+    monkeypatch.setattr(cpu_kernel, "tiles_available", lambda: False)
+    monkeypatch.setattr(cpu_kernel, "TILES", None)
+    assert not cpu_kernel.tiles_on()
+    monkeypatch.setattr(cpu_kernel, "TILES", True)
+    with pytest.raises(RuntimeError, match="TILES is True"):
+        cpu_kernel.tiles_on()
 
 
 def _problem():

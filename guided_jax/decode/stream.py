@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
+from guided_jax.decode import cpu_kernel
 from guided_jax.decode.beam import score_draws, step_draws
 from guided_jax.decode.cache import DecoderCache, capacity, decode_beams, init_cache, single_history
 from guided_jax.decode.constraints import Constraints, _is_concrete, as_constraints
@@ -146,7 +147,7 @@ def stream_step(
     return with_region_fallback(wanted, lambda regions: _step_jit(*args, regions=regions), give_up)
 
 
-_last_packed: tuple | None = None  # (weak reference to a decoder, its packed weights)
+_last_packed: tuple | None = None  # (weak reference to a decoder, its packed weights, whether with tiles)
 
 
 def _packed_weights(model: TrajectoryModel) -> Array | None:
@@ -155,13 +156,17 @@ def _packed_weights(model: TrajectoryModel) -> Array | None:
     loop calling :func:`stream_step` packs them once, not every tick (the ~1 MB concatenation
     was most of a tick's cost); None under a trace, where the step packs them itself."""
     global _last_packed
-    decoder, last = model.cvae.decoder, _last_packed  # read once: another thread may replace it
-    if last is not None and last[0]() is decoder:  # concrete when kept, so still
+    decoder, last, tiles = (
+        model.cvae.decoder,
+        _last_packed,
+        cpu_kernel.tiles_on(),
+    )  # read once: another thread may replace it
+    if last is not None and last[0]() is decoder and last[2] == tiles:  # concrete when kept, so still
         return last[1]
     if not _is_concrete(*jax.tree.leaves(decoder)):
         return None
     packed = pack_decoder(decoder)
-    _last_packed = (weakref.ref(decoder, _forget_packed), packed)
+    _last_packed = (weakref.ref(decoder, _forget_packed), packed, tiles)
     return packed
 
 

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 SOURCES = tuple(Path(__file__).with_name(name) for name in ("beam_step.cc", "swept_penalty.cc", "top_k.cc", "ndtri.cc"))
-HEADERS = (Path(__file__).with_name("ffi_common.h"),)
+HEADERS = tuple(Path(__file__).with_name(name) for name in ("ffi_common.h", "amx_dense.h"))
 
 
 # How many threads one call splits its beams (vmapped: its problems) over, the calling thread
@@ -48,10 +48,16 @@ def _threads_from_environment() -> int:
 
 
 THREADS = _threads_from_environment()
+# Whether the compiled step's dense products run on AMX tiles (``amx_dense.h``: x86 CPUs with AMX,
+# Linux >= 5.16; results within ~1e-5 relative of float32's, 2x faster): None, where the kernel
+# reports them usable (``tiles_available``); False, never. Read when the weights are packed
+# (``pack_decoder``); GUIDED_JAX_TILES=0 in the environment sets False.
+TILES: bool | None = False if os.environ.get("GUIDED_JAX_TILES", "1") == "0" else None
 TARGET = "guided_jax_beam_step"
 PENALTY_TARGET = "guided_jax_swept_penalty"
 TOP_K_TARGET = "guided_jax_top_k"
 NDTRI_TARGET = "guided_jax_ndtri"
+PACK_TILES_TARGET = "guided_jax_pack_tiles"
 # -fno-trapping-math lets the compiler vectorise min/max and floor (the exp); no reassociation
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-w", "-fno-trapping-math", "-fno-math-errno")
 if platform.machine().lower() in ("x86_64", "amd64"):
@@ -111,16 +117,39 @@ def available() -> bool:
     if compiler is None:
         warnings.warn("no C++ compiler found: beam decoding on CPU runs as XLA ops (slower)", stacklevel=2)
         return False
+    global _library
     try:
         library = ctypes.cdll.LoadLibrary(str(build(compiler)))
+        library.GuidedJaxTiles.restype = ctypes.c_int
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(library.GuidedJaxBeamStep), platform="cpu")
         jax.ffi.register_ffi_target(PENALTY_TARGET, jax.ffi.pycapsule(library.GuidedJaxSweptPenalty), platform="cpu")
         jax.ffi.register_ffi_target(TOP_K_TARGET, jax.ffi.pycapsule(library.GuidedJaxTopK), platform="cpu")
         jax.ffi.register_ffi_target(NDTRI_TARGET, jax.ffi.pycapsule(library.GuidedJaxNdtri), platform="cpu")
+        jax.ffi.register_ffi_target(PACK_TILES_TARGET, jax.ffi.pycapsule(library.GuidedJaxPackTiles), platform="cpu")
     except (OSError, RuntimeError, AttributeError) as error:
         warnings.warn(f"the CPU beam-step kernel is unavailable ({error}); beam decoding runs as XLA ops", stacklevel=2)
         return False
+    _library = library
     return True
+
+
+_library: ctypes.CDLL | None = None
+
+
+@functools.cache
+def tiles_available() -> bool:
+    """Whether the kernel can multiply on AMX tiles here (built for a CPU with them, and Linux
+    lets this process use them)."""
+    return available() and bool(_library.GuidedJaxTiles())
+
+
+def tiles_on() -> bool:
+    """What ``TILES`` means now (True where it is True but the tiles are unavailable: an error)."""
+    if TILES is None:
+        return tiles_available()
+    if TILES and not tiles_available():
+        raise RuntimeError("cpu_kernel.TILES is True but this CPU kernel has no AMX tiles")
+    return bool(TILES)
 
 
 def switched_on(switch: bool | None, name: str) -> bool:
@@ -143,9 +172,15 @@ def _block_parts(block, *products):
     return [block.norm.scale, block.norm.offset] + [a for p in products for a in (p.weight, p.bias)]
 
 
+def _tile_shape(inp: int, out: int) -> bool:
+    """``amx_dense.h``'s ``tile_shape``: whether a product has tile blocks."""
+    return inp % 32 == 0 and out % 16 == 0 and inp <= 4096
+
+
 def pack_decoder(decoder) -> jax.Array:
     """Every weight of ``decoder`` as one float32 vector, products input-major (``x @ W``), in
-    the order ``beam_step.cc``'s ``read_weights`` reads them."""
+    the order ``beam_step.cc``'s ``read_weights`` reads them; where ``tiles_on()``, followed (from
+    a multiple of 16 floats) by the tile blocks of every product of a tile shape, in that order."""
     from guided_jax.model.attention import input_major
 
     decoder = input_major(decoder)  # a no-op on an input-major decoder
@@ -158,7 +193,31 @@ def pack_decoder(decoder) -> jax.Array:
     if decoder.final_norm is not None:
         parts += [decoder.final_norm.scale, decoder.final_norm.offset]
     parts += [decoder.head.hidden.weight, decoder.head.hidden.bias, decoder.head.out.weight, decoder.head.out.bias]
-    return jnp.concatenate([jnp.ravel(p).astype(jnp.float32) for p in parts])
+    packed = jnp.concatenate([jnp.ravel(p).astype(jnp.float32) for p in parts])
+    if not tiles_on():
+        return packed
+    products = [decoder.embed.linear.weight]  # in beam_step.cc's for_each_product order
+    for layer in decoder.layers:
+        sa, ca, mlp = layer.self_attention.attention, layer.cross_attention.attention, layer.mlp
+        products += [sa.query.weight, sa.key_value.weight, sa.out.weight, ca.query.weight, ca.out.weight]
+        products += [mlp.hidden.weight, mlp.out.weight]
+    products += [decoder.head.hidden.weight, decoder.head.out.weight]
+    size = -(-packed.shape[-1] // 16) * 16 + sum(w.size for w in products if _tile_shape(*w.shape))
+    result = jax.ShapeDtypeStruct((*packed.shape[:-1], size), jnp.float32)
+    call = jax.ffi.ffi_call(PACK_TILES_TARGET, result, vmap_method="expand_dims")
+    data_dim = np.int64(decoder.head.out.weight.shape[-1] // 2)
+    return call(packed, data_dim=data_dim, **_decoder_attributes(decoder))
+
+
+def _decoder_attributes(decoder) -> dict:
+    """The decoder's dims as the compiled calls' attributes (beam_step and pack_tiles)."""
+    layer = decoder.layers[0]
+    return dict(
+        dim=np.int64(decoder.embed.positions.shape[-1]), heads=np.int64(layer.self_attention.attention.heads),
+        layers=np.int64(len(decoder.layers)), hidden=np.int64(layer.mlp.hidden.weight.shape[-1]),
+        max_horizon=np.int64(decoder.embed.positions.shape[0]), velocity=np.int64(decoder.velocity_tokens),
+        goal_offset=np.int64(decoder.goal_offset_tokens), pre_norm=np.int64(layer.self_attention.pre_norm),
+    )  # fmt: skip
 
 
 def beam_step(decoder, weights, token, previous, parent, ancestors, goal, position, time, context_out,
@@ -171,8 +230,7 @@ def beam_step(decoder, weights, token, previous, parent, ancestors, goal, positi
     if not available():
         raise RuntimeError("the CPU beam-step kernel is unavailable (see the warning)")
     layer = decoder.layers[0]
-    L, (B, d), S = len(decoder.layers), token.shape, ancestors.shape[-1]
-    D = decoder.embed.positions.shape[-1]
+    (B, d), S = token.shape, ancestors.shape[-1]
     results = (
         jax.ShapeDtypeStruct((B, d), jnp.float32),
         jax.ShapeDtypeStruct((B, d), jnp.float32),
@@ -180,10 +238,7 @@ def beam_step(decoder, weights, token, previous, parent, ancestors, goal, positi
         jax.ShapeDtypeStruct(kv.shape, jnp.float32),
     )
     attributes = dict(
-        dim=np.int64(D), heads=np.int64(layer.self_attention.attention.heads), layers=np.int64(L),
-        hidden=np.int64(layer.mlp.hidden.weight.shape[-1]), latents=np.int64(context_keys.shape[-1]),
-        max_horizon=np.int64(decoder.embed.positions.shape[0]), velocity=np.int64(decoder.velocity_tokens),
-        goal_offset=np.int64(decoder.goal_offset_tokens), pre_norm=np.int64(layer.self_attention.pre_norm),
+        **_decoder_attributes(decoder), latents=np.int64(context_keys.shape[-1]),
         eps=np.float32(layer.self_attention.norm.eps), std_floor=np.float32(decoder.head.floor),
         threads=np.int64(THREADS),
     )  # fmt: skip

@@ -25,6 +25,7 @@
 //                                  cache's own buffer (aliased by the caller), so that only
 //                                  position p is written (an XLA update of it cost ~8 us per step)
 
+#include "amx_dense.h"
 #include "ffi_common.h"
 
 #if defined(__AVX2__) && defined(__FMA__)
@@ -41,6 +42,16 @@ struct Dims {
   bool velocity, goal_offset, pre_norm;
   float eps, std_floor;
 };
+
+// The decoder's dims from the attributes beam_step and pack_tiles share.
+Dims decoder_dims(int64_t data_dim, int64_t dim, int64_t heads, int64_t layers, int64_t hidden, int64_t max_horizon,
+                  int64_t velocity, int64_t goal_offset, int64_t pre_norm) {
+  Dims m{};
+  m.data_dim = data_dim, m.dim = dim, m.heads = heads, m.head_dim = dim / heads, m.layers = layers, m.hidden = hidden;
+  m.max_horizon = max_horizon, m.velocity = velocity != 0, m.goal_offset = goal_offset != 0, m.pre_norm = pre_norm != 0;
+  m.features = m.data_dim * (1 + m.velocity + m.goal_offset);
+  return m;
+}
 
 // exp on [-87, 88] by 2^n * P(r), the Cephes single-precision polynomial: branch-free, so the
 // compiler vectorises the loops that call it (relative error ~1e-7).
@@ -106,11 +117,14 @@ inline void dense_rows(const float* x, int64_t r, int64_t inp, const float* w, c
     }
 }
 
-// y (rows, out) = x (rows, inp) @ w (inp, out) + bias, by blocks of at most 6 rows (5 without
-// AVX-512's 32 registers) of as even sizes as can be: 13 rows 5 + 4 + 4, 12 rows 6 + 6, where
-// 5 + 5 + 2 + 1 and 5 + 5 + 2 read the weights as often for less work (the halves of 25 beams
-// on two threads: 100 -> 91 and 86 -> 78 us per step at width 64 in the harness, session 21).
-void dense(const float* x, int64_t rows, int64_t inp, const float* w, const float* bias, int64_t out, float* y) {
+// y (rows, out) = x (rows, inp) @ w (inp, out) + bias: on AMX tiles from w's tile blocks where
+// they are packed and this thread holds its tiles (amx_dense.h); otherwise by blocks of at most
+// 6 rows (5 without AVX-512's 32 registers) of as even sizes as can be: 13 rows 5 + 4 + 4, 12
+// rows 6 + 6, where 5 + 5 + 2 + 1 and 5 + 5 + 2 read the weights as often for less work (the
+// halves of 25 beams on two threads: 100 -> 91 and 86 -> 78 us per step at width 64, session 21).
+void dense(const float* x, int64_t rows, int64_t inp, const float* w, const float* bias, int64_t out, float* y,
+           const uint16_t* tiles = nullptr) {
+  if (tiles != nullptr && TileScope::active) return dense_tiles(x, rows, inp, tiles, bias, out, y);
 #if defined(__AVX512F__)
   constexpr int64_t kMaxRows = 6;
 #else
@@ -178,8 +192,21 @@ struct Reader {
   }
 };
 
-struct Block {  // one residual block's norm and its two products (attention: query and out)
+// The products' tile blocks after the float32 weights, where pack_decoder appended them (AMX):
+// each product of a tile shape, in the order read, 2 inp out bfloat16 (inp out floats).
+struct TileReader {
+  const uint16_t* at;  // nullptr: no blocks packed
+  const uint16_t* take(int64_t inp, int64_t out) {
+    if (at == nullptr || !tile_shape(inp, out)) return nullptr;
+    const uint16_t* blocks = at;
+    at += 2 * inp * out;
+    return blocks;
+  }
+};
+
+struct Block {  // one residual block's norm and its two products (attention: query and out), their tile blocks
   const float *norm_scale, *norm_offset, *w_in, *b_in, *w_kv, *b_kv, *w_out, *b_out;
+  const uint16_t *t_in = nullptr, *t_kv = nullptr, *t_out = nullptr;
 };
 
 struct Layer {
@@ -191,10 +218,29 @@ struct Weights {
   std::vector<Layer> layers;
   const float *final_scale, *final_offset;
   const float *head_w1, *head_b1, *head_w2, *head_b2;
-  int64_t size;
+  const uint16_t *embed_t = nullptr, *head_t1 = nullptr, *head_t2 = nullptr;
+  int64_t size;  // floats read: the float32 weights, then any tile blocks
+  bool tiles = false;
 };
 
-Weights read_weights(const Dims& m, const float* packed) {
+// f(weight, inp, out, its tile blocks' pointer) for every product, in the order of their tile blocks.
+template <class F>
+void for_each_product(const Dims& m, Weights& w, const F& f) {
+  const int64_t D = m.dim;
+  f(w.embed_w, m.features, D, w.embed_t);
+  for (Layer& layer : w.layers) {
+    Block &sa = layer.self_attention, &ca = layer.cross_attention, &mlp = layer.mlp;
+    f(sa.w_in, D, D, sa.t_in), f(sa.w_kv, D, 2 * D, sa.t_kv), f(sa.w_out, D, D, sa.t_out);
+    f(ca.w_in, D, D, ca.t_in), f(ca.w_out, D, D, ca.t_out);
+    f(mlp.w_in, D, m.hidden, mlp.t_in), f(mlp.w_out, m.hidden, D, mlp.t_out);
+  }
+  f(w.head_w1, D, D, w.head_t1), f(w.head_w2, D, 2 * m.data_dim, w.head_t2);
+}
+
+// The weights in `packed` (size floats): the float32 ones, then, where size says so, the tile
+// blocks (from the float32 part's size rounded up to 16 floats, 64-byte aligned). w.size is
+// what was read, for the caller to check against `size`.
+Weights read_weights(const Dims& m, const float* packed, int64_t size) {
   Reader r{packed};
   Weights w;
   const int64_t D = m.dim;
@@ -225,6 +271,12 @@ Weights read_weights(const Dims& m, const float* packed) {
   w.head_w1 = r.take(D * D), w.head_b1 = r.take(D);
   w.head_w2 = r.take(D * 2 * m.data_dim), w.head_b2 = r.take(2 * m.data_dim);
   w.size = r.at - packed;
+  if (size == w.size) return w;
+  const int64_t start = (w.size + 15) / 16 * 16;
+  TileReader t{reinterpret_cast<const uint16_t*>(packed + start)};
+  for_each_product(m, w, [&](const float*, int64_t inp, int64_t out, const uint16_t*& tiles) { tiles = t.take(inp, out); });
+  w.size = start + (reinterpret_cast<const float*>(t.at) - (packed + start));
+  w.tiles = true;
   return w;
 }
 
@@ -642,7 +694,7 @@ void beam_step(const Dims& m, const Weights& w, const float* token, const float*
       for (int64_t i = 0; i < d; ++i) f[at++] = goal[i] - tok[i];
   }
   float* h = s.h.data();
-  dense(s.features.data(), n, m.features, w.embed_w, w.embed_b, D, h);
+  dense(s.features.data(), n, m.features, w.embed_w, w.embed_b, D, h, w.embed_t);
   const float* position = w.positions + time * D;
   for (int64_t r = 0; r < n; ++r)
     for (int64_t i = 0; i < D; ++i) h[r * D + i] += position[i];
@@ -652,8 +704,8 @@ void beam_step(const Dims& m, const Weights& w, const float* token, const float*
     // causal self-attention: positions 0 .. p-1 from the cache through the ancestor table, p from kv
     const Block& sa = layer.self_attention;
     const float* x = block_input(m, sa, h, s.x.data(), n);
-    dense(x, n, D, sa.w_in, sa.b_in, D, s.q.data());
-    dense(x, n, D, sa.w_kv, sa.b_kv, 2 * D, s.kv.data());
+    dense(x, n, D, sa.w_in, sa.b_in, D, s.q.data(), sa.t_in);
+    dense(x, n, D, sa.w_kv, sa.b_kv, 2 * D, s.kv.data(), sa.t_kv);
     for (int64_t r = 0; r < n; ++r) {
       std::memcpy(cache_at_p + ((l * 2 + 0) * B + first + r) * D, s.kv.data() + r * 2 * D, D * sizeof(float));
       std::memcpy(cache_at_p + ((l * 2 + 1) * B + first + r) * D, s.kv.data() + r * 2 * D + D, D * sizeof(float));
@@ -662,7 +714,7 @@ void beam_step(const Dims& m, const Weights& w, const float* token, const float*
     const Attention attention{B, H, dh, S, p, row_stride, cache + l * 2 * B * D, ancestors_out, first, n,
                               s.row_pointers.data()};
     attend_layer(attention, s.q.data(), s.kv.data(), s.scores.data(), s.mixed.data());
-    dense(s.mixed.data(), n, D, sa.w_out, sa.b_out, D, s.out.data());
+    dense(s.mixed.data(), n, D, sa.w_out, sa.b_out, D, s.out.data(), sa.t_out);
     residual(m, sa, h, s.out.data(), n);
     // cross-attention onto z
     const Block& ca = layer.cross_attention;
@@ -672,23 +724,23 @@ void beam_step(const Dims& m, const Weights& w, const float* token, const float*
       const int64_t K = m.latents;
       const float* ck = context_keys + l * D * K;  // (H, dh, K)
       const float* xc = block_input(m, ca, h, s.x.data(), n);
-      dense(xc, n, D, ca.w_in, ca.b_in, D, s.q.data());
+      dense(xc, n, D, ca.w_in, ca.b_in, D, s.q.data(), ca.t_in);
       attend_latents(s.q.data(), n, ck, context_values + l * D * K, H, dh, K, scale, s.scores.data(), s.mixed.data());
-      dense(s.mixed.data(), n, D, ca.w_out, ca.b_out, D, s.out.data());
+      dense(s.mixed.data(), n, D, ca.w_out, ca.b_out, D, s.out.data(), ca.t_out);
     }
     residual(m, ca, h, s.out.data(), n);
     // MLP
     const Block& mlp = layer.mlp;
     const float* xm = block_input(m, mlp, h, s.x.data(), n);
-    dense(xm, n, D, mlp.w_in, mlp.b_in, m.hidden, s.hidden.data());
+    dense(xm, n, D, mlp.w_in, mlp.b_in, m.hidden, s.hidden.data(), mlp.t_in);
     for (int64_t i = 0; i < n * m.hidden; ++i) s.hidden[i] = gelu(s.hidden[i]);
-    dense(s.hidden.data(), n, m.hidden, mlp.w_out, mlp.b_out, D, s.out.data());
+    dense(s.hidden.data(), n, m.hidden, mlp.w_out, mlp.b_out, D, s.out.data(), mlp.t_out);
     residual(m, mlp, h, s.out.data(), n);
   }
   if (m.pre_norm) layer_norm(h, n, D, w.final_scale, w.final_offset, m.eps, h);
-  dense(h, n, D, w.head_w1, w.head_b1, D, s.hidden.data());
+  dense(h, n, D, w.head_w1, w.head_b1, D, s.hidden.data(), w.head_t1);
   for (int64_t i = 0; i < n * D; ++i) s.hidden[i] = gelu(s.hidden[i]);
-  dense(s.hidden.data(), n, D, w.head_w2, w.head_b2, 2 * d, s.head.data());
+  dense(s.hidden.data(), n, D, w.head_w2, w.head_b2, 2 * d, s.head.data(), w.head_t2);
   for (int64_t r = 0; r < n; ++r)
     for (int64_t i = 0; i < d; ++i) {
       const int64_t b = first + r;
@@ -707,14 +759,12 @@ ffi::Error BeamStepImpl(ffi::AnyBuffer weights, ffi::AnyBuffer token, ffi::AnyBu
                         int64_t heads, int64_t layers, int64_t hidden, int64_t latents, int64_t max_horizon,
                         int64_t velocity, int64_t goal_offset, int64_t pre_norm, float eps, float std_floor,
                         int64_t threads, ffi::ThreadPool pool) {
-  Dims m;
   const auto tdims = token.dimensions();
   const auto adims = ancestors.dimensions();
   if (tdims.size() < 2 || adims.size() < 2) return ffi::Error::InvalidArgument("beam_step: token and ancestors need (B, d) and (B, S)");
-  m.beams = tdims[tdims.size() - 2], m.data_dim = tdims[tdims.size() - 1], m.capacity = adims[adims.size() - 1];
-  m.dim = dim, m.heads = heads, m.head_dim = dim / heads, m.layers = layers, m.hidden = hidden, m.latents = latents;
-  m.max_horizon = max_horizon, m.velocity = velocity != 0, m.goal_offset = goal_offset != 0, m.pre_norm = pre_norm != 0;
-  m.features = m.data_dim * (1 + m.velocity + m.goal_offset), m.eps = eps, m.std_floor = std_floor;
+  Dims m = decoder_dims(tdims[tdims.size() - 1], dim, heads, layers, hidden, max_horizon, velocity, goal_offset, pre_norm);
+  m.beams = tdims[tdims.size() - 2], m.capacity = adims[adims.size() - 1];
+  m.latents = latents, m.eps = eps, m.std_floor = std_floor;
   if (m.heads > 256 || m.dim > 1024) return ffi::Error::InvalidArgument("beam_step: at most 256 heads and width 1024");
   Batching batch;
   const auto mdims = mean->dimensions();
@@ -742,7 +792,7 @@ ffi::Error BeamStepImpl(ffi::AnyBuffer weights, ffi::AnyBuffer token, ffi::AnyBu
   for (int64_t n = 0; n < batch.count; ++n) {
     const float* packed = weights.typed_data<float>() + batch.offset(wdims, wsize, n);
     if (packed != read_from) {
-      problem_weights.push_back(read_weights(m, packed));
+      problem_weights.push_back(read_weights(m, packed, wsize));
       read_from = packed;
       if (problem_weights.back().size != wsize) return ffi::Error::InvalidArgument("beam_step: the packed weights do not match the dims");
     }
@@ -773,6 +823,7 @@ ffi::Error BeamStepImpl(ffi::AnyBuffer weights, ffi::AnyBuffer token, ffi::AnyBu
     thread_local Scratch scratch;
     scratch.reserve(m);
     const FlushDenormals flush;  // per thread: the pool's threads have their own MXCSR
+    const TileScope tiles(problem_weights[weights_of[n]].tiles);  // and their own tiles
     beam_step(m, problem_weights[weights_of[n]], token.typed_data<float>() + at[1], previous.typed_data<float>() + at[2],
               parent.typed_data<int32_t>() + at[3], ancestors.typed_data<int32_t>() + at[4],
               goal.typed_data<float>() + at[5], st[0], st[1], context_out.typed_data<float>() + at[7],
@@ -785,7 +836,60 @@ ffi::Error BeamStepImpl(ffi::AnyBuffer weights, ffi::AnyBuffer token, ffi::AnyBu
   return ffi::Error::Success();
 }
 
+// packed (..., W') = the float32 weights (..., W) padded to a multiple of 16 floats, then the tile
+// blocks of each product of a tile shape (amx_dense.h), for read_weights to find.
+ffi::Error PackTilesImpl(ffi::AnyBuffer weights, ffi::Result<ffi::AnyBuffer> packed, int64_t data_dim, int64_t dim,
+                         int64_t heads, int64_t layers, int64_t hidden, int64_t max_horizon, int64_t velocity,
+                         int64_t goal_offset, int64_t pre_norm) {
+#ifndef GUIDED_JAX_AMX
+  return ffi::Error::InvalidArgument("pack_tiles: this kernel was built without AMX tiles");
+#else
+  const Dims m = decoder_dims(data_dim, dim, heads, layers, hidden, max_horizon, velocity, goal_offset, pre_norm);
+  const auto wdims = weights.dimensions(), pdims = packed->dimensions();
+  if (weights.element_type() != ffi::DataType::F32 || wdims.size() == 0 || pdims.size() != wdims.size())
+    return ffi::Error::InvalidArgument("pack_tiles: float32 weights (..., W) expected");
+  const int64_t W = wdims[wdims.size() - 1], P = pdims[pdims.size() - 1], count = weights.element_count() / std::max<int64_t>(W, 1);
+  const float* from = weights.typed_data<float>();
+  float* to = packed->typed_data<float>();
+  for (int64_t n = 0; n < count; ++n, from += W, to += P) {
+    Weights w = read_weights(m, from, W);
+    if (w.size != W) return ffi::Error::InvalidArgument("pack_tiles: the weights do not match the dims");
+    std::memcpy(to, from, W * sizeof(float));
+    const int64_t start = (W + 15) / 16 * 16;
+    std::fill(to + W, to + start, 0.0f);
+    uint16_t* blocks = reinterpret_cast<uint16_t*>(to + start);
+    const uint16_t* end = reinterpret_cast<const uint16_t*>(to + P);
+    bool fits = true;
+    for_each_product(m, w, [&](const float* x, int64_t inp, int64_t out, const uint16_t*&) {
+      if (!tile_shape(inp, out)) return;
+      if (blocks + 2 * inp * out > end) {
+        fits = false;
+        return;
+      }
+      pack_tile_blocks(x, inp, out, blocks);
+      blocks += 2 * inp * out;
+    });
+    if (!fits || blocks != end) return ffi::Error::InvalidArgument("pack_tiles: the result's size does not match the tile blocks");
+  }
+  return ffi::Error::Success();
+#endif
+}
+
 }  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GuidedJaxPackTiles, PackTilesImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()  // weights
+                                  .Ret<ffi::AnyBuffer>()  // packed
+                                  .Attr<int64_t>("data_dim")
+                                  .Attr<int64_t>("dim")
+                                  .Attr<int64_t>("heads")
+                                  .Attr<int64_t>("layers")
+                                  .Attr<int64_t>("hidden")
+                                  .Attr<int64_t>("max_horizon")
+                                  .Attr<int64_t>("velocity")
+                                  .Attr<int64_t>("goal_offset")
+                                  .Attr<int64_t>("pre_norm"));
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GuidedJaxBeamStep, BeamStepImpl,
                               ffi::Ffi::Bind()
@@ -817,3 +921,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GuidedJaxBeamStep, BeamStepImpl,
                                   .Attr<float>("std_floor")
                                   .Attr<int64_t>("threads")
                                   .Ctx<ffi::ThreadPool>());
+
+// Whether the kernel multiplies on AMX tiles here (built for a CPU with them, and Linux lets
+// this process use them): pack_decoder appends the tile blocks only then.
+extern "C" int GuidedJaxTiles() { return guided_jax::amx_permitted() ? 1 : 0; }
