@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -113,6 +114,37 @@ def test_tile_blocks_hold_each_products_bfloat16_parts(monkeypatch):
     stacked = np.asarray(jax.vmap(cpu_kernel.pack_decoder)(both))
     np.testing.assert_array_equal(stacked[0], packed)
     np.testing.assert_array_equal(stacked[1], np.asarray(cpu_kernel.pack_decoder(other)))
+
+
+def test_packed_weights_are_kept_per_decoder_and_generate_uses_its_own(monkeypatch):
+    """``packed_weights`` packs a concrete decoder once (the same array while that decoder
+    lives, dropped with it; None under a trace), and generate() with two models alternating
+    (their weights packed outside the program) equals generate traced with each model, which
+    packs in the program."""
+    import gc
+
+    monkeypatch.setattr(cache_module, "CPU_KERNEL", True)
+    model, start, goal, items = _problem()
+    other = eqx.tree_at(
+        lambda m: m.cvae, model, init_model(model.config, space="ee", robot="panda", key=jax.random.key(9)).cvae
+    )
+    first = cpu_kernel.packed_weights(model.cvae.decoder)
+    np.testing.assert_array_equal(first, cpu_kernel.pack_decoder(model.cvae.decoder))
+    assert cpu_kernel.packed_weights(other.cvae.decoder) is not first
+    assert cpu_kernel.packed_weights(model.cvae.decoder) is first
+    seen = []
+    jax.jit(lambda d: seen.append(cpu_kernel.packed_weights(d)) or 0)(model.cvae.decoder)
+    assert seen == [None]
+    cons = gj.Constraints.combine(3, items)
+    run = lambda m: gj.generate(m, start, goal, cons, key=jax.random.key(5), beam_size=4, horizon=12).trajectory  # noqa: E731
+    traced = jax.jit(run)
+    for m in (model, other, model):  # float rounding apart (the traced call fuses differently)
+        np.testing.assert_allclose(run(m), traced(m), rtol=1e-5, atol=1e-6)
+    assert np.abs(run(model) - run(other)).max() > 1e-3
+    gone = cpu_kernel.packed_weights(_tiny_decoder(32, seed=3))
+    assert gone is not None
+    gc.collect()
+    assert all(kept[0]() is not None for kept in cpu_kernel._packed.values())
 
 
 def test_tiles_switched_on_where_unavailable_is_an_error(monkeypatch):

@@ -246,15 +246,27 @@ def score_draws(u, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperat
 
 @functools.partial(jax.jit, static_argnames=("horizon", "beams"))
 def beam_generate(
-    model: TrajectoryModel, start, goal, cons: Constraints, key, z, temperature, kinematics, horizon: int, beams: int
+    model: TrajectoryModel,
+    start,
+    goal,
+    cons: Constraints,
+    key,
+    z,
+    temperature,
+    kinematics,
+    horizon: int,
+    beams: int,
+    weights=None,
 ) -> GenerateResult:
-    """Beam search from ``start`` to ``goal`` (physical) with latent ``z``; returns the best beam."""
+    """Beam search from ``start`` to ``goal`` (physical) with latent ``z``; returns the best beam.
+    ``weights``: the decoder packed for the compiled CPU step (``cpu_kernel.packed_weights``), or
+    None (packed here where the step is used)."""
     norm, decoder, S = model.normalizer, input_major(model.cvae.decoder), beams
     s, g = norm.encode(start), norm.encode(goal)
     ncons = _normalised(cons, norm.mean, norm.scale)
     cache, mean, std = init_cache(decoder, z, s, g, horizon, horizon)
     tile = lambda a: jnp.broadcast_to(a, (S, *jnp.shape(a)))  # noqa: E731
-    cache, mean, std = tile_beams(cache, S, decoder), tile(mean), tile(std)
+    cache, mean, std = tile_beams(cache, S, decoder, weights), tile(mean), tile(std)
     x_t = x_prev = tile(s)
     # all beams start equal: only beam 0's candidates may continue from the first step (the
     # others' scores NEG keep theirs out of the top S; a mask per step was one more op per step)

@@ -267,14 +267,14 @@ def decode_step(
 # cache several times per step (measured: generate with beam 1 took 6.1 instead of 3.2 ms).
 
 
-def tile_beams(cache: DecoderCache, beams: int, decoder: Decoder | None = None) -> DecoderCache:
+def tile_beams(cache: DecoderCache, beams: int, decoder: Decoder | None = None, weights=None) -> DecoderCache:
     """``beams`` copies of one cache: keys/values (beams, H, dh, S) per layer, previous (beams, d);
     in the ancestry layout (``ANCESTRY_CACHE``) keys/values (S, beams, H, dh) and ancestors
     (beams, S); for the compiled CPU step (``CPU_KERNEL``, which needs the input-major ``decoder``)
-    keys (S, L, 2, beams, D), ancestors and the packed weights (one beam included); otherwise,
-    for one beam, the cache itself."""
+    keys (S, L, 2, beams, D), ancestors and the packed weights (``weights`` where given:
+    ``cpu_kernel.packed_weights``; one beam included); otherwise, for one beam, the cache itself."""
     if decoder is not None and _cpu_kernel():  # one beam too: one call per step beats XLA's ops
-        return _kernel_layout(cache, beams, decoder)
+        return _kernel_layout(cache, beams, decoder, weights)
     if beams == 1:
         return cache
     tile = lambda a: jnp.broadcast_to(a, (beams, *a.shape))  # noqa: E731
@@ -287,7 +287,7 @@ def tile_beams(cache: DecoderCache, beams: int, decoder: Decoder | None = None) 
                           previous=tile(cache.previous))  # fmt: skip
 
 
-def _kernel_layout(cache: DecoderCache, beams: int, decoder: Decoder) -> DecoderCache:
+def _kernel_layout(cache: DecoderCache, beams: int, decoder: Decoder, weights=None) -> DecoderCache:
     """``beams`` copies of one cache in the compiled CPU step's layout: keys (S, L, 2, beams, D),
     values empty, previous (beams, d), ancestors (beams, S), the packed weights, and the values
     onto z latent-major, context_values (L, H, K, dh) (transposed once here, not in every step)."""
@@ -298,7 +298,8 @@ def _kernel_layout(cache: DecoderCache, beams: int, decoder: Decoder) -> Decoder
     kv = jnp.broadcast_to(kv[:, :, :, None], (kv.shape[0], kv.shape[1], 2, beams, kv.shape[-1]))
     previous = jnp.broadcast_to(cache.previous, (beams, *cache.previous.shape))
     ancestors = jnp.zeros((beams, kv.shape[0]), jnp.int32)
-    return cache._replace(keys=(kv,), values=(), previous=previous, weights=pack_decoder(decoder), ancestors=ancestors,
+    weights = pack_decoder(decoder) if weights is None else weights
+    return cache._replace(keys=(kv,), values=(), previous=previous, weights=weights, ancestors=ancestors,
                           context_values=jnp.swapaxes(cache.context_values, -1, -2))  # fmt: skip
 
 

@@ -86,7 +86,17 @@ def _bank_select(total, bank, valid, banks: int, beams: int):
 
 @functools.partial(jax.jit, static_argnames=("horizon", "beams"))
 def cbs_generate(
-    model: TrajectoryModel, start, goal, cons: Constraints, key, z, temperature, kinematics, horizon: int, beams: int
+    model: TrajectoryModel,
+    start,
+    goal,
+    cons: Constraints,
+    key,
+    z,
+    temperature,
+    kinematics,
+    horizon: int,
+    beams: int,
+    weights=None,
 ) -> GenerateResult:
     """Constrained beam search from ``start`` to ``goal`` (physical) with latent ``z``; the
     best beam of the highest bank. Same arguments and result as ``beam.beam_generate``."""
@@ -100,7 +110,7 @@ def cbs_generate(
     via, n_via = cons.via, cons.via.active.sum()
     cache, mean, std = init_cache(decoder, z, s, g, horizon, horizon)
     tile = lambda a: jnp.broadcast_to(a, (S, *jnp.shape(a)))  # noqa: E731
-    cache, mean, std = tile_beams(cache, S, decoder), tile(mean), tile(std)
+    cache, mean, std = tile_beams(cache, S, decoder, weights), tile(mean), tile(std)
     x_t = x_prev = tile(s)
     score, logp = jnp.zeros(S), jnp.zeros(S)
     body = jnp.zeros((S, horizon - 2, s.shape[0]))

@@ -255,9 +255,10 @@ SEARCHES = ("beam", "cbs")
 STATIC = ("horizon", "beams", "search", "use_demo")
 
 
-def _generate_program(model, start, goal, cons, key, demo, temperature, joint_range, kinematics, *, horizon: int,
-                      beams: int, search: str, use_demo: bool) -> GenerateResult:  # fmt: skip
-    """What :func:`generate` compiles (:class:`Generator` too, with the model as constants)."""
+def _generate_program(model, start, goal, cons, key, demo, temperature, joint_range, kinematics, weights=None, *,
+                      horizon: int, beams: int, search: str, use_demo: bool) -> GenerateResult:  # fmt: skip
+    """What :func:`generate` compiles (:class:`Generator` too, with the model as constants);
+    ``weights``: the decoder packed for the compiled CPU step, or None (packed in the program)."""
     from guided_jax.decode.beam import beam_generate
     from guided_jax.decode.cbs import cbs_generate
 
@@ -266,7 +267,7 @@ def _generate_program(model, start, goal, cons, key, demo, temperature, joint_ra
     k_z, k_steps = jax.random.split(key)
     z = latent(model, start, goal, k_z, demo, horizon, use_demo)
     run = beam_generate if search == "beam" else cbs_generate
-    return run(model, start, goal, cons, k_steps, z, temperature, kinematics, horizon, beams)
+    return run(model, start, goal, cons, k_steps, z, temperature, kinematics, horizon, beams, weights)
 
 
 # The one compiled program behind generate() (one per model structure and static arguments; new
@@ -304,7 +305,7 @@ def generate(
     """
     args, static = _arguments(model, start, goal, constraints, key, demo, beam_size, search, temperature, horizon,
                               joint_limits)  # fmt: skip
-    return _generate(model, *args, **static)
+    return _generate(model, *args, _packed_weights(model), **static)
 
 
 class Generator:
@@ -330,6 +331,14 @@ class Generator:
         args, static = _arguments(self.model, start, goal, constraints, key, demo, beam_size, search, temperature,
                                   horizon, joint_limits)  # fmt: skip
         return self._program(*args, **static)
+
+
+def _packed_weights(model: TrajectoryModel):
+    """The decoder packed once for the compiled CPU step where it runs (not on every call:
+    ~0.3-0.4 ms of a ~10 ms beam-25 call at width 64), or None."""
+    from guided_jax.decode import cache, cpu_kernel
+
+    return cpu_kernel.packed_weights(model.cvae.decoder) if cache._cpu_kernel() else None
 
 
 def _arguments(model, start, goal, constraints, key, demo, beam_size, search, temperature, horizon, joint_limits):

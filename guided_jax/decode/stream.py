@@ -17,7 +17,6 @@ import dataclasses
 import functools
 import os
 import warnings
-import weakref
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -135,7 +134,7 @@ def stream_step(
     constraints = _prepared(constraints, d, state.draws.shape[0] + 2, model.robot if joint else None)
     observed, use_observed = _observation(observed, d)
     kinematics = _robot_kinematics(model.robot) if model.space == "joint" else None
-    weights = _packed_weights(model) if state.kernel else None
+    weights = cpu_kernel.packed_weights(model.cvae.decoder) if state.kernel else None
     args = (model, state, constraints, observed, use_observed, kinematics, weights)
 
     def give_up(error):
@@ -145,36 +144,6 @@ def stream_step(
 
     wanted = _regions_wanted(model) and _is_concrete(state.step)  # under a trace, no fallback: no regions
     return with_region_fallback(wanted, lambda regions: _step_jit(*args, regions=regions), give_up)
-
-
-_last_packed: tuple | None = None  # (weak reference to a decoder, its packed weights, whether with tiles)
-
-
-def _packed_weights(model: TrajectoryModel) -> Array | None:
-    """``pack_decoder`` of the model's decoder for the compiled CPU step, kept for the last
-    decoder seen (an immutable pytree: the same object, the same weights), so that a control
-    loop calling :func:`stream_step` packs them once, not every tick (the ~1 MB concatenation
-    was most of a tick's cost); None under a trace, where the step packs them itself."""
-    global _last_packed
-    decoder, last, tiles = (
-        model.cvae.decoder,
-        _last_packed,
-        cpu_kernel.tiles_on(),
-    )  # read once: another thread may replace it
-    if last is not None and last[0]() is decoder and last[2] == tiles:  # concrete when kept, so still
-        return last[1]
-    if not _is_concrete(*jax.tree.leaves(decoder)):
-        return None
-    packed = pack_decoder(decoder)
-    _last_packed = (weakref.ref(decoder, _forget_packed), packed, tiles)
-    return packed
-
-
-def _forget_packed(reference) -> None:
-    """Drops the kept weights with their decoder (a weak reference's callback)."""
-    global _last_packed
-    if _last_packed is not None and _last_packed[0] is reference:
-        _last_packed = None
 
 
 class StreamStepper:

@@ -52,7 +52,16 @@ def input_major(tree):
     on every iteration (measured: 23 weight transposes per decoding step); transposing once
     before the loop removes them."""
     is_dense = lambda m: isinstance(m, Dense)  # noqa: E731
-    return jax.tree.map(lambda m: InputMajorDense(m.weight.T, m.bias) if is_dense(m) else m, tree, is_leaf=is_dense)
+    return jax.tree.map(lambda m: _input_major(m) if is_dense(m) else m, tree, is_leaf=is_dense)
+
+
+def _input_major(dense: Dense) -> InputMajorDense:
+    """Concrete weights transposed now, even while a program is traced (so that what is built
+    from them, such as the CPU step's packed weights, stays concrete)."""
+    if isinstance(dense.weight, jax.core.Tracer):
+        return InputMajorDense(dense.weight.T, dense.bias)
+    with jax.ensure_compile_time_eval():
+        return InputMajorDense(dense.weight.T, dense.bias)
 
 
 class LayerNorm(eqx.Module):

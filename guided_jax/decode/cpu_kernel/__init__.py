@@ -24,7 +24,9 @@ import platform
 import shutil
 import subprocess
 import tempfile
+import threading
 import warnings
+import weakref
 from pathlib import Path
 
 import jax
@@ -180,7 +182,16 @@ def _tile_shape(inp: int, out: int) -> bool:
 def pack_decoder(decoder) -> jax.Array:
     """Every weight of ``decoder`` as one float32 vector, products input-major (``x @ W``), in
     the order ``beam_step.cc``'s ``read_weights`` reads them; where ``tiles_on()``, followed (from
-    a multiple of 16 floats) by the tile blocks of every product of a tile shape, in that order."""
+    a multiple of 16 floats) by the tile blocks of every product of a tile shape, in that order.
+    A decoder of concrete arrays is packed now, even while a program is traced (one constant, not
+    a call on every run: compiled-in weights, as ``StreamStepper`` has them)."""
+    if not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(decoder)):
+        with jax.ensure_compile_time_eval():
+            return _pack_decoder(decoder)
+    return _pack_decoder(decoder)
+
+
+def _pack_decoder(decoder) -> jax.Array:
     from guided_jax.model.attention import input_major
 
     decoder = input_major(decoder)  # a no-op on an input-major decoder
@@ -207,6 +218,37 @@ def pack_decoder(decoder) -> jax.Array:
     call = jax.ffi.ffi_call(PACK_TILES_TARGET, result, vmap_method="expand_dims")
     data_dim = np.int64(decoder.head.out.weight.shape[-1] // 2)
     return call(packed, data_dim=data_dim, **_decoder_attributes(decoder))
+
+
+_packed: dict[int, tuple] = {}  # id(decoder) -> (weak reference to it, tiles_on(), its packed weights)
+_packed_lock = threading.Lock()
+_PACKED_KEPT = 4
+
+
+def packed_weights(decoder) -> jax.Array | None:
+    """``pack_decoder(decoder)`` of a concrete decoder, kept for the last few decoders packed (an
+    immutable pytree: the same object, the same weights), so that calls with the same model
+    pack them once (~0.3-0.4 ms per call at width 64 on this CPU, more than a beam-25 step);
+    None for a traced decoder (the program packs it itself)."""
+    tiles = tiles_on()
+    kept = _packed.get(id(decoder))
+    if kept is not None and kept[0]() is decoder and kept[1] == tiles:  # concrete when kept, so still
+        return kept[2]
+    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(decoder)):  # after: the walk costs
+        return None
+    packed = pack_decoder(decoder)
+    with _packed_lock:
+        while len(_packed) >= _PACKED_KEPT:
+            _packed.pop(next(iter(_packed)))
+        _packed[id(decoder)] = (weakref.ref(decoder, functools.partial(_forget, id(decoder))), tiles, packed)
+    return packed
+
+
+def _forget(key: int, reference) -> None:
+    """Drops a decoder's kept weights with the decoder (a weak reference's callback)."""
+    with _packed_lock:
+        if key in _packed and _packed[key][0] is reference:
+            del _packed[key]
 
 
 def _decoder_attributes(decoder) -> dict:

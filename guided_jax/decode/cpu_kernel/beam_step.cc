@@ -823,7 +823,10 @@ ffi::Error BeamStepImpl(ffi::AnyBuffer weights, ffi::AnyBuffer token, ffi::AnyBu
     thread_local Scratch scratch;
     scratch.reserve(m);
     const FlushDenormals flush;  // per thread: the pool's threads have their own MXCSR
-    const TileScope tiles(problem_weights[weights_of[n]].tiles);  // and their own tiles
+    // and their own tiles, for items of at least 6 beams: fewer rows fill too little of a tile
+    // (the float32 loops were faster at 4 rows, the tiles at 6: 3.28 / 3.62 and 4.20 / 3.77 us per
+    // width-64 layer, session 23)
+    const TileScope tiles(problem_weights[weights_of[n]].tiles && last - first >= 6);
     beam_step(m, problem_weights[weights_of[n]], token.typed_data<float>() + at[1], previous.typed_data<float>() + at[2],
               parent.typed_data<int32_t>() + at[3], ancestors.typed_data<int32_t>() + at[4],
               goal.typed_data<float>() + at[5], st[0], st[1], context_out.typed_data<float>() + at[7],
