@@ -40,11 +40,14 @@ def test_kernel_beam_steps_equal_the_xla_beam_steps(variant, monkeypatch):
     _compare_beam_steps(dataclasses.replace(tiny_config(3), **variant), 5, monkeypatch)
 
 
-@pytest.mark.parametrize("beams", [2, 3, 6, 7, 13, 16, 25])
-def test_kernel_beam_steps_equal_the_xla_beam_steps_at_every_row_block(beams, monkeypatch):
-    """The dense products' row blocks of 2 to 6 rows (13 beams: 5 + 4 + 4; 7: 4 + 3), or on AMX
-    tiles 16 rows at a time (16; 25: 16 + 9), each equal the XLA step."""
-    config = dataclasses.replace(tiny_config(3), embed_dim=32, decoder_heads=4, num_latents=1, velocity_tokens=True)
+@pytest.mark.parametrize(
+    "width, beams", [(32, 2), (32, 3), (32, 6), (32, 7), (32, 13), (64, 5), (64, 6), (64, 16), (64, 25)]
+)
+def test_kernel_beam_steps_equal_the_xla_beam_steps_at_every_row_block(width, beams, monkeypatch):
+    """The dense products' row blocks of 2 to 6 rows (13 beams: 5 + 4 + 4; 7: 4 + 3), or (width
+    64, where the CPU has AMX) on tiles 16 rows at a time (6; 16; 25: 16 + 9; 5 beams: too few for
+    tiles), each equal the XLA step."""
+    config = dataclasses.replace(tiny_config(3), embed_dim=width, decoder_heads=4, num_latents=1, velocity_tokens=True)
     _compare_beam_steps(config, beams, monkeypatch)
 
 

@@ -55,6 +55,9 @@ THREADS = _threads_from_environment()
 # reports them usable (``tiles_available``); False, never. Read when the weights are packed
 # (``pack_decoder``); GUIDED_JAX_TILES=0 in the environment sets False.
 TILES: bool | None = False if os.environ.get("GUIDED_JAX_TILES", "1") == "0" else None
+# The narrowest decoder whose products go on tiles: at width 32 the kernel's step was no faster
+# with them (72.2 / 74.3 us per step, 25 beams), at width 64 faster (100.3 -> 88.0; session 23).
+TILES_MIN_WIDTH = 64
 TARGET = "guided_jax_beam_step"
 PENALTY_TARGET = "guided_jax_swept_penalty"
 TOP_K_TARGET = "guided_jax_top_k"
@@ -181,8 +184,9 @@ def _tile_shape(inp: int, out: int) -> bool:
 
 def pack_decoder(decoder) -> jax.Array:
     """Every weight of ``decoder`` as one float32 vector, products input-major (``x @ W``), in
-    the order ``beam_step.cc``'s ``read_weights`` reads them; where ``tiles_on()``, followed (from
-    a multiple of 16 floats) by the tile blocks of every product of a tile shape, in that order.
+    the order ``beam_step.cc``'s ``read_weights`` reads them; where ``tiles_on()`` and the decoder
+    is at least ``TILES_MIN_WIDTH`` wide, followed (from a multiple of 16 floats) by the tile blocks
+    of every product of a tile shape, in that order.
     A decoder of concrete arrays is packed now, even while a program is traced (one constant, not
     a call on every run: compiled-in weights, as ``StreamStepper`` has them)."""
     if not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(decoder)):
@@ -205,7 +209,7 @@ def _pack_decoder(decoder) -> jax.Array:
         parts += [decoder.final_norm.scale, decoder.final_norm.offset]
     parts += [decoder.head.hidden.weight, decoder.head.hidden.bias, decoder.head.out.weight, decoder.head.out.bias]
     packed = jnp.concatenate([jnp.ravel(p).astype(jnp.float32) for p in parts])
-    if not tiles_on():
+    if not tiles_on() or decoder.embed.positions.shape[-1] < TILES_MIN_WIDTH:
         return packed
     products = [decoder.embed.linear.weight]  # in beam_step.cc's for_each_product order
     for layer in decoder.layers:
