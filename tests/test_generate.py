@@ -191,6 +191,57 @@ def test_a_list_of_items_equals_its_combined_value(model):
     np.testing.assert_allclose(listed.trajectory[5], data.ee[4, 5], atol=1e-6)
 
 
+_KIND_SETS = {
+    "none": [],
+    "position": [gj.PositionBounds(-0.6, 0.9)],
+    "velocity": [gj.VelocityBounds(-0.3, 0.3)],
+    "acceleration": [gj.AccelerationBounds(-0.2, 0.2)],
+    "via": "via",
+    "sphere": "sphere",
+    "all": "all",
+}
+
+
+@pytest.mark.parametrize("kinds", list(_KIND_SETS))
+@pytest.mark.parametrize("beams, search", [(1, "beam"), (4, "beam"), (3, "cbs")])
+def test_a_program_that_knows_the_constraint_kinds_equals_one_that_checks_them(model, kinds, beams, search,
+                                                                               monkeypatch):  # fmt: skip
+    """generate() compiles for the kinds of constraint present (no run-time cond for what is
+    absent); its trajectories equal the program that checks at run time (kinds unknown, as
+    under vmap over constraints), for each kind alone, none and all."""
+    import importlib
+
+    generate_module = importlib.import_module("guided_jax.decode.generate")
+    m, data = model
+    start, goal = jnp.asarray(data.ee[2, 0]), jnp.asarray(data.ee[2, -1])
+    middle, reach = (start + goal) / 2, float(jnp.linalg.norm(goal - start)) / 2  # a sphere every path crosses
+    via, sphere = gj.ViaPoint(6, data.ee[2, 6]), gj.SphereObstacles(middle, 0.5 * reach, weight=1e3)
+    items = {"via": [via], "sphere": [sphere], "all": [via, sphere, gj.PositionBounds(-0.6, 0.9),
+             gj.VelocityBounds(-0.3, 0.3), gj.AccelerationBounds(-0.2, 0.2)]}.get(kinds, _KIND_SETS[kinds])  # fmt: skip
+    if search == "cbs" and not any(isinstance(i, gj.ViaPoint) for i in items):
+        items = [*items, via]
+    cons = Constraints.combine(3, items)
+    run = lambda: generate(m, start, goal, cons, key=jax.random.key(3), horizon=H, beam_size=beams, search=search)  # noqa: E731
+    known = run()
+    monkeypatch.setattr(generate_module, "_kinds", lambda c: None)
+    checked = run()
+    for a, b in zip(jax.tree.leaves(known), jax.tree.leaves(checked), strict=True):
+        np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), rtol=1e-6, atol=1e-7)
+
+
+def test_constraint_kinds_are_read_from_concrete_values():
+    from guided_jax.decode.constraints import kinds_present
+
+    assert kinds_present(Constraints.create(3)) == frozenset()
+    assert kinds_present(Constraints.combine(3, [gj.VelocityBounds(-0.1, 0.1)])) == {"bounds", "motion bounds"}
+    assert kinds_present(Constraints.combine(3, [gj.PositionBounds(-1.0, 1.0)])) == {"bounds"}
+    spheres = Constraints.combine(3, [gj.SphereObstacles(jnp.zeros(3), 0.1)], max_obstacles=3)
+    assert kinds_present(spheres) == {"obstacles"}
+    padded = Constraints.combine(3, [gj.ViaPoint(3, jnp.zeros(3))], max_obstacles=2)  # spheres all inactive
+    assert kinds_present(padded) == frozenset()
+    assert jax.jit(lambda c: kinds_present(c) is None)(spheres)
+
+
 def test_new_values_of_the_same_shapes_do_not_retrace(model):
     m, data = model
     calls = []

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool
 
 from guided_jax.decode.cache import decode_beams, init_cache, tile_beams
-from guided_jax.decode.constraints import SEARCH_MARGIN, Constraints
+from guided_jax.decode.constraints import SEARCH_MARGIN, Constraints, known_kind
 from guided_jax.decode.generate import (
     GenerateResult,
     Guided,
@@ -125,7 +125,8 @@ def beam_predictive(mean, std, x_t, x_prev, j, ncons, cons, norm, temperature, k
         odd = jnp.arange(candidates) % 2 == 1
         return near[:, None] & odd[None]
 
-    wide = jax.lax.cond(obstacles.active.any(), widened, lambda: jnp.zeros((mean.shape[0], candidates), bool))
+    narrow = lambda: jnp.zeros((mean.shape[0], candidates), bool)  # noqa: E731
+    wide = _when(known_kind(cons, "obstacles"), obstacles.active.any(), widened, narrow)
     return BeamPredictive(g, wide, _guided_truncation(_both_widths(g)) if intervals else None)
 
 
@@ -196,6 +197,14 @@ def top_k(values, k: int):
     return jax.lax.top_k(values, k)
 
 
+def _when(known: bool | None, condition, then, otherwise):
+    """``then()`` if ``condition``, else ``otherwise()``: decided now where ``known`` (the
+    program knows the constraints' kinds), else by one ``lax.cond``."""
+    if known is not None:
+        return then() if known else otherwise()
+    return jax.lax.cond(condition, then, otherwise)
+
+
 def score_predictive(u, predictive: BeamPredictive, mean, std, x_t, score, j, cons, norm, kinematics, *, goal,
                      horizon):  # fmt: skip
     """:func:`score_draws` from the step's :func:`beam_predictive`.
@@ -204,21 +213,23 @@ def score_predictive(u, predictive: BeamPredictive, mean, std, x_t, score, j, co
     along the last axis, and with d (3) last the candidates' quantile and penalty ran 2x slower
     (measured: beam-25 ``generate`` 26.6 -> 22.4 ms for the quantile alone)."""
     guided, wide = predictive.guided._replace(feasible=None), predictive.wide
+    unbounded = known_kind(cons, "bounds") is False  # then every interval is open: ndtri alone
     if predictive.intervals is None:
         g = jax.tree.map(lambda a: _dimension_major(a[:, None]), guided)  # (d, B, 1)
         widen = jnp.where(wide, EXPLORE_NEAR_OBSTACLES, 1.0)
-        cand = _guided_draw(_dimension_major(u), g._replace(std=g.std * widen))  # all B x R at once: no vmap
+        cand = _guided_draw(_dimension_major(u), g._replace(std=g.std * widen), unbounded)  # all B x R at once: no vmap
     else:
         pick = lambda a: jnp.where(wide, a[..., 1:2], a[..., 0:1])  # noqa: E731  (d, B, 2) -> (d, B, R)
         both = jax.tree.map(_dimension_major, _both_widths(guided))  # std (d, B, 2), the rest (d, B, 1)
         intervals = jax.tree.map(_dimension_major, predictive.intervals)
-        cand = _guided_quantile(_dimension_major(u), both._replace(std=pick(both.std)), jax.tree.map(pick, intervals))
+        cand = _guided_quantile(_dimension_major(u), both._replace(std=pick(both.std)), jax.tree.map(pick, intervals),
+                                unbounded)  # fmt: skip
     if _materialise():
         cand = _materialised(cand, j)
     obstacles = cons.obstacles
     end_effector = lambda x: _end_effector_major(x, norm, kinematics)  # noqa: E731
 
-    def penalty(cand):  # (B, R): the candidate's swept step and the step after it
+    def swept(cand):  # (B, R): the candidate's swept step and the step after it
         x_last = _dimension_major(x_t)[..., None]  # (d, B, 1)
         ee_t, ee_cand = end_effector(x_last), end_effector(cand)
         after = end_effector(_step_after(cand, x_last, j, goal[:, None, None], horizon))
@@ -230,7 +241,7 @@ def score_predictive(u, predictive: BeamPredictive, mean, std, x_t, score, j, co
 
     zeros = jnp.zeros(u.shape[:2], u.dtype)
     ok = jnp.broadcast_to(predictive.guided.feasible[:, None], u.shape[:2])
-    penalty = jax.lax.cond(obstacles.active.any(), penalty, lambda _: zeros, cand)
+    penalty = _when(known_kind(cons, "obstacles"), obstacles.active.any(), lambda: swept(cand), lambda: zeros)
     cand = jnp.moveaxis(cand, 0, -1)  # (B, R, d)
     cand_logp = -gaussian_nll(cand, mean[:, None], std[:, None]).sum(-1)  # summed over d last: a sum over the
     return cand, ok, cand_logp, score[:, None] + cand_logp - penalty  # leading axis rounded differently under vmap

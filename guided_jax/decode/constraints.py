@@ -438,6 +438,29 @@ def _spheres(centers, radii, weights, size: int) -> Spheres:
     )
 
 
+def kinds_present(cons: "Constraints") -> frozenset | None:
+    """The kinds of constraint a concrete ``cons`` holds: "bounds" where a position, velocity or
+    acceleration bound is finite, "motion bounds" where a velocity or acceleration one is,
+    "obstacles" where a sphere is active; None where its values are traced."""
+    boxes = (cons.position, cons.velocity, cons.acceleration)
+    leaves = [cons.obstacles.active, *(a for box in boxes for a in (box.lower, box.upper))]
+    if not _is_concrete(*leaves):
+        return None
+    finite = [
+        bool(np.isfinite(np.asarray(box.lower)).any() | np.isfinite(np.asarray(box.upper)).any()) for box in boxes
+    ]
+    kinds = {"bounds"} if any(finite) else set()
+    kinds |= {"motion bounds"} if finite[1] or finite[2] else set()
+    kinds |= {"obstacles"} if bool(np.asarray(cons.obstacles.active).any()) else set()
+    return frozenset(kinds)
+
+
+def known_kind(cons: "Constraints", kind: str) -> bool | None:
+    """Whether ``cons`` holds ``kind`` (of :func:`kinds_present`) as its program knows: True,
+    False, or None (not known: decide at run time)."""
+    return None if cons.known is None else kind in cons.known
+
+
 class Constraints(eqx.Module):
     """All constraints of one problem, of fixed shapes; build with :meth:`combine` (from
     items) or :meth:`create` (from keywords). Velocity and acceleration are stored per step."""
@@ -447,6 +470,9 @@ class Constraints(eqx.Module):
     acceleration: Box  # per step² (already multiplied by dt²)
     via: ViaPoints
     obstacles: Spheres
+    # which kinds are present, where the compiled program knows (``generate`` sets it inside its
+    # program from concrete values: see ``kinds_present``); None, not known (checked at run time)
+    known: frozenset | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         d = jnp.shape(self.position.lower)

@@ -10,7 +10,9 @@ Everything is in normalised units inside, physical outside.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import weakref
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -21,7 +23,14 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from guided_jax.decode.cache import decode_step, init_cache
-from guided_jax.decode.constraints import Box, Constraints, as_constraints, nearest_on_segment
+from guided_jax.decode.constraints import (
+    Box,
+    Constraints,
+    as_constraints,
+    kinds_present,
+    known_kind,
+    nearest_on_segment,
+)
 from guided_jax.decode.truncated import Truncation, truncated_quantile, truncation, uniform
 from guided_jax.model.attention import input_major
 from guided_jax.model.trained import TrajectoryModel
@@ -58,6 +67,7 @@ def _normalised(cons: Constraints, mean, scale) -> Constraints:
         acceleration=Box(cons.acceleration.lower / scale, cons.acceleration.upper / scale),
         via=eqx.tree_at(lambda v: v.position, via, (via.position - mean) / scale),
         obstacles=cons.obstacles,
+        known=cons.known,
     )
 
 
@@ -89,14 +99,18 @@ class Guided(NamedTuple):
     feasible: Bool[Array, ""]
 
 
-def _goal_reach(x_t, goal, remaining, velocity: Box, acceleration: Box, horizon: int) -> tuple[Array, Array]:
+def _goal_reach(x_t, goal, remaining, velocity: Box, acceleration: Box, horizon: int,
+                bounded: bool | None = None) -> tuple[Array, Array]:  # fmt: skip
     """The interval of x_j (d,) from which ``goal`` stays reachable ``remaining`` (r) steps later
     under the velocity and acceleration bounds (any final velocity): :func:`_goal_reach_lines`,
     skipped (one ``lax.cond``) when every bound is infinite and the interval is (-inf, inf)
-    (beam-25 ``generate`` with obstacles and no bounds ~9 % faster on CPU: benchmarks/RESULTS.md)."""
+    (beam-25 ``generate`` with obstacles and no bounds ~9 % faster on CPU: benchmarks/RESULTS.md);
+    ``bounded``: whether a velocity or acceleration bound is finite, where known (no ``cond``)."""
     ends = jnp.stack([velocity.lower, velocity.upper, acceleration.lower, acceleration.upper])
     lines = lambda: _goal_reach_lines(x_t, goal, remaining, velocity, acceleration, horizon)  # noqa: E731
     unbounded = lambda: (jnp.full_like(x_t, -jnp.inf), jnp.full_like(x_t, jnp.inf))  # noqa: E731
+    if bounded is not None:
+        return lines() if bounded else unbounded()
     return jax.lax.cond(jnp.isfinite(ends).any(), lines, unbounded)
 
 
@@ -149,16 +163,18 @@ def _guided(mean, std, x_t, x_prev, j, cons: Constraints, scale, temperature, go
     lower, upper = jnp.where(lower <= upper, lower, compromise), jnp.where(lower <= upper, upper, compromise)
     # Keep the goal reachable inside this step's bounds; if it no longer is (bounds tightened
     # mid-motion, say), the bounds win and the step goes as far towards the goal as they allow.
-    reach_lower, reach_upper = _goal_reach(x_t, goal, horizon - 1 - j, cons.velocity, cons.acceleration, horizon)
+    reach_lower, reach_upper = _goal_reach(x_t, goal, horizon - 1 - j, cons.velocity, cons.acceleration, horizon,
+                                           known_kind(cons, "motion bounds"))  # fmt: skip
     feasible &= ((reach_lower <= upper + slack) & (reach_upper >= lower - slack)).all()
     lower, upper = jnp.clip(reach_lower, lower, upper), jnp.clip(reach_upper, lower, upper)
     return Guided(post_mean, post_std, lower, upper, feasible)
 
 
-def _guided_draw(u: Float[Array, "... d"], g: Guided) -> Float[Array, "... d"]:
+def _guided_draw(u: Float[Array, "... d"], g: Guided, unbounded: bool = False) -> Float[Array, "... d"]:
     """Samples of the guided predictive ``g`` ((d,) fields, or any shape broadcasting with
-    ``u``) from uniform draws ``u`` (``truncated.uniform``): one array, no vmap needed."""
-    return _guided_quantile(u, g, _guided_truncation(g))
+    ``u``) from uniform draws ``u`` (``truncated.uniform``): one array, no vmap needed;
+    ``unbounded``: known to have no bound (its intervals all open)."""
+    return _guided_quantile(u, g, _guided_truncation(g), unbounded)
 
 
 def _guided_truncation(g: Guided) -> Truncation:
@@ -167,11 +183,14 @@ def _guided_truncation(g: Guided) -> Truncation:
     return truncation((g.lower - g.mean) / safe_std, (g.upper - g.mean) / safe_std)
 
 
-def _guided_quantile(u: Float[Array, "... d"], g: Guided, t: Truncation) -> Float[Array, "... d"]:
+def _guided_quantile(
+    u: Float[Array, "... d"], g: Guided, t: Truncation, unbounded: bool = False
+) -> Float[Array, "... d"]:
     """:func:`_guided_draw` at ``u`` given ``t = _guided_truncation(g)`` (broadcasting: draws
     from few predictives share their intervals' work)."""
     safe_std = jnp.where(g.std > 0, g.std, 1.0)
-    x = jnp.where(g.std > 0, g.mean + safe_std * truncated_quantile(u, t), jnp.clip(g.mean, g.lower, g.upper))
+    q = truncated_quantile(u, t, open_=unbounded)
+    x = jnp.where(g.std > 0, g.mean + safe_std * q, jnp.clip(g.mean, g.lower, g.upper))
     return jnp.where(g.lower == g.upper, g.lower, x)
 
 
@@ -252,16 +271,21 @@ def plain_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, 
 SEARCHES = ("beam", "cbs")
 
 
-STATIC = ("horizon", "beams", "search", "use_demo")
+STATIC = ("horizon", "beams", "search", "use_demo", "kinds")
 
 
 def _generate_program(model, start, goal, cons, key, demo, temperature, joint_range, kinematics, weights=None, *,
-                      horizon: int, beams: int, search: str, use_demo: bool) -> GenerateResult:  # fmt: skip
+                      horizon: int, beams: int, search: str, use_demo: bool,
+                      kinds: frozenset | None = None) -> GenerateResult:  # fmt: skip
     """What :func:`generate` compiles (:class:`Generator` too, with the model as constants);
-    ``weights``: the decoder packed for the compiled CPU step, or None (packed in the program)."""
+    ``weights``: the decoder packed for the compiled CPU step, or None (packed in the program);
+    ``kinds``: which kinds of constraint the calls have (``constraints.kinds_present``), so that
+    the steps decide without a run-time ``cond`` (one program per set of kinds), or None."""
     from guided_jax.decode.beam import beam_generate
     from guided_jax.decode.cbs import cbs_generate
 
+    if kinds is not None:
+        cons = dataclasses.replace(cons, known=kinds)
     if joint_range is not None:
         cons = _within(cons, *joint_range)
     k_z, k_steps = jax.random.split(key)
@@ -300,8 +324,11 @@ def generate(
     (``decode/cbs.py``). For joint-space models the robot's joint range is an implicit position
     bound unless ``joint_limits=False``. ``jax.vmap`` over start, goal, constraints (a stack of
     ``Constraints`` values of one shape) and key; one compiled program serves every call of
-    the same shapes and static arguments. On a CPU with XLA on one thread, ``jax.lax.map``
-    over problems ran beam search 1.46x faster than ``jax.vmap`` (benchmarks/RESULTS.md).
+    the same shapes and static arguments and, for concrete constraints, the same kinds of
+    constraint present (finite bounds, velocity or acceleration ones, spheres: the steps then
+    skip what is absent without run-time checks; a vmapped stack is one program). On a CPU
+    with XLA on one thread, ``jax.lax.map`` over problems ran beam search 1.46x faster than
+    ``jax.vmap`` (benchmarks/RESULTS.md).
     """
     args, static = _arguments(model, start, goal, constraints, key, demo, beam_size, search, temperature, horizon,
                               joint_limits)  # fmt: skip
@@ -368,8 +395,27 @@ def _arguments(model, start, goal, constraints, key, demo, beam_size, search, te
     demo = _no_demo(horizon, d) if demo is None else jnp.asarray(demo, jnp.float32)
     joint_range = _joint_range(model.robot, d) if model.space == "joint" and joint_limits else None
     kinematics = _robot_kinematics(model.robot) if model.space == "joint" else None
-    static = dict(horizon=horizon, beams=beam_size, search=search, use_demo=use_demo)
+    kinds = _kinds(constraints)
+    if kinds is not None and joint_range is not None:  # the joint range bounds every position
+        kinds |= {"bounds"}
+    static = dict(horizon=horizon, beams=beam_size, search=search, use_demo=use_demo, kinds=kinds)
     return (start, goal, constraints, key, demo, _scalar(temperature), joint_range, kinematics), static
+
+
+_last_kinds: tuple | None = None  # (weak reference to a Constraints value, its kinds)
+
+
+def _kinds(cons: Constraints) -> frozenset | None:
+    """``kinds_present(cons)``, kept for the last value seen (immutable: the same object, the
+    same kinds), so that calls reusing one value read its arrays once."""
+    global _last_kinds
+    last = _last_kinds
+    if last is not None and last[0]() is cons:
+        return last[1]
+    kinds = kinds_present(cons)
+    if kinds is not None:
+        _last_kinds = (weakref.ref(cons), kinds)
+    return kinds
 
 
 # Per call, a new device array cost 0.24-0.39 ms each on this CPU (a beam-1 generate ~3 ms):
