@@ -256,19 +256,8 @@ def score_draws(u, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperat
 
 
 @functools.partial(jax.jit, static_argnames=("horizon", "beams"))
-def beam_generate(
-    model: TrajectoryModel,
-    start,
-    goal,
-    cons: Constraints,
-    key,
-    z,
-    temperature,
-    kinematics,
-    horizon: int,
-    beams: int,
-    weights=None,
-) -> GenerateResult:
+def beam_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, z, temperature, kinematics, horizon: int,
+                  beams: int, weights=None) -> GenerateResult:  # fmt: skip
     """Beam search from ``start`` to ``goal`` (physical) with latent ``z``; returns the best beam.
     ``weights``: the decoder packed for the compiled CPU step (``cpu_kernel.packed_weights``), or
     None (packed here where the step is used)."""

@@ -85,19 +85,8 @@ def _bank_select(total, bank, valid, banks: int, beams: int):
 
 
 @functools.partial(jax.jit, static_argnames=("horizon", "beams"))
-def cbs_generate(
-    model: TrajectoryModel,
-    start,
-    goal,
-    cons: Constraints,
-    key,
-    z,
-    temperature,
-    kinematics,
-    horizon: int,
-    beams: int,
-    weights=None,
-) -> GenerateResult:
+def cbs_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, z, temperature, kinematics, horizon: int,
+                 beams: int, weights=None) -> GenerateResult:  # fmt: skip
     """Constrained beam search from ``start`` to ``goal`` (physical) with latent ``z``; the
     best beam of the highest bank. Same arguments and result as ``beam.beam_generate``."""
     norm, decoder, S = model.normalizer, input_major(model.cvae.decoder), beams
