@@ -121,9 +121,11 @@ def _log_ndtr_of_bound(x):
 def truncated_quantile(u: Float[Array, "..."], t: Truncation, *, open_: bool = False) -> Float[Array, "..."]:
     """The N(0, 1) quantile truncated to ``t``'s interval at ``u`` in (0, 1) (elementwise,
     broadcasting ``u`` against ``t``'s fields: many draws from few intervals pay for the
-    intervals' ``log_ndtr`` once); ``open_``: every interval known to be open, so ``ndtri(u)``
-    without the run-time check (``_interval_quantile``'s ``cond``)."""
-    x = jnp.clip(_ndtri(u) if open_ else _interval_quantile(u, t.log_a, t.log_b), t.a, t.b)
+    intervals' ``log_ndtr`` once); ``open_``: every interval known to be (-inf, inf), so
+    ``ndtri(u)`` alone (what the rest computes there), and the intervals go unused."""
+    if open_:
+        return jnp.broadcast_to(_ndtri(u), jnp.broadcast_shapes(jnp.shape(u), jnp.shape(t.a)))
+    x = jnp.clip(_interval_quantile(u, t.log_a, t.log_b), t.a, t.b)
     return jnp.where(t.flip, -x, x)
 
 
