@@ -187,9 +187,12 @@ def _guided_quantile(
     u: Float[Array, "... d"], g: Guided, t: Truncation, unbounded: bool = False
 ) -> Float[Array, "... d"]:
     """:func:`_guided_draw` at ``u`` given ``t = _guided_truncation(g)`` (broadcasting: draws
-    from few predictives share their intervals' work)."""
+    from few predictives share their intervals' work); ``unbounded``: every interval known to be
+    (-inf, inf), where the clips and the point-interval test change nothing and are left out."""
     safe_std = jnp.where(g.std > 0, g.std, 1.0)
     q = truncated_quantile(u, t, open_=unbounded)
+    if unbounded:
+        return jnp.where(g.std > 0, g.mean + safe_std * q, g.mean)
     x = jnp.where(g.std > 0, g.mean + safe_std * q, jnp.clip(g.mean, g.lower, g.upper))
     return jnp.where(g.lower == g.upper, g.lower, x)
 
