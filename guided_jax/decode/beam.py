@@ -34,6 +34,7 @@ from guided_jax.decode.generate import (
     _guided_truncation,
     _normalised,
     _satisfaction,
+    _when,
 )
 from guided_jax.decode.truncated import Truncation, uniform
 from guided_jax.model.attention import input_major
@@ -195,14 +196,6 @@ def top_k(values, k: int):
     if cpu_kernel.switched_on(CPU_TOP_K, "CPU_TOP_K"):
         return cpu_kernel.top_k(values, k)
     return jax.lax.top_k(values, k)
-
-
-def _when(known: bool | None, condition, then, otherwise):
-    """``then()`` if ``condition``, else ``otherwise()``: decided now where ``known`` (the
-    program knows the constraints' kinds), else by one ``lax.cond``."""
-    if known is not None:
-        return then() if known else otherwise()
-    return jax.lax.cond(condition, then, otherwise)
 
 
 def score_predictive(u, predictive: BeamPredictive, mean, std, x_t, score, j, cons, norm, kinematics, *, goal,

@@ -26,6 +26,7 @@ from guided_jax.decode.cache import decode_step, init_cache
 from guided_jax.decode.constraints import (
     Box,
     Constraints,
+    _is_concrete,
     as_constraints,
     kinds_present,
     known_kind,
@@ -109,9 +110,15 @@ def _goal_reach(x_t, goal, remaining, velocity: Box, acceleration: Box, horizon:
     ends = jnp.stack([velocity.lower, velocity.upper, acceleration.lower, acceleration.upper])
     lines = lambda: _goal_reach_lines(x_t, goal, remaining, velocity, acceleration, horizon)  # noqa: E731
     unbounded = lambda: (jnp.full_like(x_t, -jnp.inf), jnp.full_like(x_t, jnp.inf))  # noqa: E731
-    if bounded is not None:
-        return lines() if bounded else unbounded()
-    return jax.lax.cond(jnp.isfinite(ends).any(), lines, unbounded)
+    return _when(bounded, jnp.isfinite(ends).any(), lines, unbounded)
+
+
+def _when(known: bool | None, condition, then, otherwise):
+    """``then()`` if ``condition``, else ``otherwise()``: decided now where ``known`` (the
+    program knows the constraints' kinds: ``known_kind``), else by one ``lax.cond``."""
+    if known is not None:
+        return then() if known else otherwise()
+    return jax.lax.cond(condition, then, otherwise)
 
 
 def _goal_reach_lines(x_t, goal, remaining, velocity: Box, acceleration: Box, horizon: int) -> tuple[Array, Array]:
@@ -431,10 +438,6 @@ def _no_demo(horizon: int, d: int) -> Array:
 
 def _scalar(value):
     return jnp.float32(value) if isinstance(value, jax.core.Tracer) else np.float32(value)
-
-
-def _is_concrete(*values) -> bool:
-    return not any(isinstance(v, jax.core.Tracer) for v in values)
 
 
 def _point(value, d: int, name: str, space: str) -> Array:

@@ -189,7 +189,9 @@ def pack_decoder(decoder) -> jax.Array:
     of every product of a tile shape, in that order.
     A decoder of concrete arrays is packed now, even while a program is traced (one constant, not
     a call on every run: compiled-in weights, as ``StreamStepper`` has them)."""
-    if not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(decoder)):
+    from guided_jax.decode.constraints import _is_concrete
+
+    if _is_concrete(*jax.tree.leaves(decoder)):
         with jax.ensure_compile_time_eval():
             return _pack_decoder(decoder)
     return _pack_decoder(decoder)
@@ -238,7 +240,9 @@ def packed_weights(decoder) -> jax.Array | None:
     kept = _packed.get(id(decoder))
     if kept is not None and kept[0]() is decoder and kept[1] == tiles:  # concrete when kept, so still
         return kept[2]
-    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(decoder)):  # after: the walk costs
+    from guided_jax.decode.constraints import _is_concrete
+
+    if not _is_concrete(*jax.tree.leaves(decoder)):  # after the lookup: the walk costs
         return None
     packed = pack_decoder(decoder)
     with _packed_lock:

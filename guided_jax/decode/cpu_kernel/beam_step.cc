@@ -195,9 +195,9 @@ struct Reader {
 // The products' tile blocks after the float32 weights, where pack_decoder appended them (AMX):
 // each product of a tile shape, in the order read, 2 inp out bfloat16 (inp out floats).
 struct TileReader {
-  const uint16_t* at;  // nullptr: no blocks packed
-  const uint16_t* take(int64_t inp, int64_t out) {
-    if (at == nullptr || !tile_shape(inp, out)) return nullptr;
+  const uint16_t* at;
+  const uint16_t* take(int64_t inp, int64_t out) {  // nullptr for a product without blocks
+    if (!tile_shape(inp, out)) return nullptr;
     const uint16_t* blocks = at;
     at += 2 * inp * out;
     return blocks;
