@@ -14,7 +14,7 @@ from guided_jax.decode import beam as beam_module
 from guided_jax.decode import cache as cache_module
 from guided_jax.decode import cpu_kernel
 from guided_jax.decode import truncated as truncated_module
-from guided_jax.decode.cache import decode_beams, select_beams, tile_beams
+from guided_jax.decode.cache import decode_beams, init_beams, select_beams, tile_beams
 from guided_jax.decode.constraints import SEARCH_MARGIN, Spheres
 from guided_jax.model import init_model, tiny_config
 
@@ -70,6 +70,39 @@ def _compare_beam_steps(config, beams: int, monkeypatch):
     assert int(kernel.length) == horizon
     moved = select_beams(kernel, jnp.arange(beams)[::-1])
     np.testing.assert_array_equal(moved.ancestors, kernel.ancestors[::-1])
+
+
+@pytest.mark.parametrize("variant", [VARIANTS[0], VARIANTS[1], VARIANTS[5]])
+def test_prefix_call_equals_the_xla_prefix_and_leaves_only_unread_rows(variant, monkeypatch):
+    """``init_beams`` by one call (goal and start decoded for beam 0) gives the XLA prefix's
+    predictive and rows, and the steps after it never read the rows it leaves unwritten: with
+    every other row of the cache NaN, they equal the XLA steps."""
+    config, beams, horizon = dataclasses.replace(tiny_config(3), **variant), 5, 10
+    decoder, _, tokens, parents = beam_decoding_problem(config, horizon, beams, seed=2)
+    z = jax.random.normal(jax.random.key(3), (config.num_latents, config.latent_dim))
+    start, goal = jnp.array([0.1, -0.3, 0.2]), jnp.array([0.9, 0.4, -0.5])
+    monkeypatch.setattr(cache_module, "ANCESTRY_CACHE", True)
+    monkeypatch.setattr(cache_module, "CPU_KERNEL", False)
+    xla, mean, std = init_beams(decoder, z, start, goal, horizon, horizon, beams)
+    monkeypatch.setattr(cache_module, "CPU_KERNEL", True)
+    kernel, kernel_mean, kernel_std = jax.jit(init_beams, static_argnums=(4, 5, 6))(
+        decoder, z, start, goal, horizon, horizon, beams
+    )
+    np.testing.assert_allclose(kernel_mean, mean, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(kernel_std, std, rtol=1e-5, atol=1e-6)
+    kv = kernel.keys[0]  # (S, L, 2, B, D)
+    reference = cache_module._kernel_layout(cache_module.init_cache(decoder, z, start, goal, horizon, horizon)[0],
+                                            beams, decoder)  # fmt: skip
+    np.testing.assert_allclose(kv[:2, :, :, 0], reference.keys[0][:2, :, :, 0], rtol=1e-5, atol=1e-5)
+    poisoned = jnp.full_like(kv, jnp.nan).at[:2, :, :, 0].set(kv[:2, :, :, 0])
+    kernel = kernel._replace(keys=(poisoned,))
+    assert int(kernel.length) == 2 and (kernel.ancestors == 0).all()
+    step = jax.jit(decode_beams)
+    for j in range(horizon - 2):
+        xla, mean, std = step(decoder, xla, tokens[j], parents[j])
+        kernel, kernel_mean, kernel_std = step(decoder, kernel, tokens[j], parents[j])
+        np.testing.assert_allclose(kernel_mean, mean, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(kernel_std, std, rtol=1e-5, atol=1e-6)
 
 
 def _tiny_decoder(embed_dim: int, seed: int):
@@ -170,8 +203,9 @@ def _problem():
 
 @pytest.mark.parametrize("search", ["beam", "cbs"])
 def test_kernel_generates_the_xla_trajectories(search, monkeypatch):
-    """``generate`` with beams through the kernel (and the obstacle penalty, top-k and normal
-    quantile through their calls) equals the XLA beam search (float32 rounding)."""
+    """``generate`` with beams through the kernel (its prefix, the obstacle penalty, top-k, normal
+    quantile and the whole selection through their calls) equals the XLA beam search (float32
+    rounding)."""
     model, start, goal, items = _problem()
     if search == "cbs":
         items.append(gj.ViaPoint(8, 0.5 * (start + goal), 0.01))
@@ -186,6 +220,7 @@ def test_kernel_generates_the_xla_trajectories(search, monkeypatch):
         monkeypatch.setattr(cache_module, "CPU_KERNEL", on)
         monkeypatch.setattr(beam_module, "CPU_PENALTY", on)
         monkeypatch.setattr(beam_module, "CPU_TOP_K", on)
+        monkeypatch.setattr(beam_module, "CPU_SELECT", on)
         monkeypatch.setattr(truncated_module, "CPU_NDTRI", on)
         jax.clear_caches()  # the layout is read when the program is traced
         results.append(run())
@@ -318,6 +353,64 @@ def test_kernel_penalty_equals_the_spheres_penalty():
     close(vmapped, jax.vmap(reference)(*points, batch))
     shared = jax.vmap(lambda *a: cpu_kernel.swept_penalty(*a, spheres, grow))(*points)  # spheres broadcast
     close(shared[0], expected)
+
+
+@pytest.mark.parametrize("bounded, spheres, known", [(False, True, True), (True, True, True), (True, True, False),
+                                                     (False, False, True), (True, False, True)])  # fmt: skip
+def test_select_call_equals_the_scores_and_top_k(bounded, spheres, known, monkeypatch):
+    """``beam.select_candidates`` (one call: draws where the program knows there are no bounds,
+    log-densities, swept penalties, top-k, gathers) returns what ``score_predictive``, ``top_k``
+    and the gathers do: the same indices, totals, candidates and log-densities, with beams near a
+    sphere (widened draws), an inactive sphere, bounds that clip, the last steps (the goal), and
+    the constraint kinds known to the program or not. The reference is XLA's: its penalty and
+    normal quantile, not the compiled calls'."""
+    from guided_jax.decode.constraints import kinds_present
+    from guided_jax.decode.generate import _normalised
+
+    monkeypatch.setattr(beam_module, "CPU_PENALTY", False)
+    monkeypatch.setattr(truncated_module, "CPU_NDTRI", False)
+
+    model, _, _, _ = _problem()
+    norm, S, horizon = model.normalizer, 6, 16
+    # beams moving 2 cm per step along x towards a sphere 24 cm ahead (and a goal beyond it),
+    # which only the step after a candidate reaches (extrapolated 10 steps at j = 1, 7 at j = 7),
+    # and an inactive sphere on them
+    origin, step = norm.decode(jnp.zeros(3)), jnp.array([0.02, 0.0, 0.0])
+    goal = origin + 15 * step
+    items = [gj.VelocityBounds(jnp.full(3, -0.025), jnp.full(3, 0.025))] if bounded else []
+    if spheres:
+        items.append(gj.SphereObstacles(jnp.stack([origin + 12 * step, origin]), jnp.array([0.05, 0.1])))
+    cons = gj.Constraints.combine(3, items)
+    if spheres:
+        cons = dataclasses.replace(cons, obstacles=dataclasses.replace(cons.obstacles, active=jnp.array([True, False])))
+    cons = dataclasses.replace(cons, known=kinds_present(cons) if known else None)
+    ncons = _normalised(cons, norm.mean, norm.scale)
+    keys = jax.random.split(jax.random.key(11), 6)
+    x_t = 0.01 * jax.random.normal(keys[0], (S, 3))
+    mean = x_t + step / norm.scale + 0.002 * jax.random.normal(keys[1], (S, 3))
+    std = 0.002 + 0.003 * jax.random.uniform(keys[2], (S, 3))
+    score, g = jax.random.normal(keys[3], (S,)), norm.encode(goal)
+
+    @jax.jit
+    def both(u, j):
+        pred = beam_module.beam_predictive(mean, std, x_t, x_t - 0.01, j, ncons, cons, norm, 1.0, None, goal=g,
+                                           horizon=horizon, candidates=S)  # fmt: skip
+        cand, _, logp, total = beam_module.score_predictive(u, pred, mean, std, x_t, score, j, cons, norm, None,
+                                                            goal=g, horizon=horizon)  # fmt: skip
+        top, index = jax.lax.top_k(total.reshape(-1), S)
+        fused = beam_module.select_candidates(jnp.moveaxis(u, -1, 0), pred, mean, std, x_t, score, j, cons, norm,
+                                              goal=g, horizon=horizon, k=S)  # fmt: skip
+        seen = jnp.stack([pred.wide.any(), (score[:, None] + logp > total).any()])  # widened, penalised
+        return (top, index, cand.reshape(-1, 3)[index], logp.reshape(-1)[index]), fused, seen
+
+    widened = 0
+    for n, j in enumerate((1, 7, horizon - 3, horizon - 2)):
+        expected, fused, seen = both(beam_module.step_draws(keys[4 + n % 2], S, S, 3), j)
+        widened += np.asarray(seen, int)
+        np.testing.assert_array_equal(fused[1], expected[1])
+        for a, b in zip(fused, expected, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+    assert (widened > 0).all() or not spheres, widened
 
 
 def test_kernel_top_k_is_lax_top_k_bit_for_bit():

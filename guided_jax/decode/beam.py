@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool
 
-from guided_jax.decode.cache import decode_beams, init_cache, tile_beams
+from guided_jax.decode.cache import decode_beams, init_beams
 from guided_jax.decode.constraints import SEARCH_MARGIN, Constraints, known_kind
 from guided_jax.decode.generate import (
     GenerateResult,
@@ -205,20 +205,7 @@ def score_predictive(u, predictive: BeamPredictive, mean, std, x_t, score, j, co
     Candidates are drawn and scored dimension-major, (d, B, R): XLA's CPU loops vectorise
     along the last axis, and with d (3) last the candidates' quantile and penalty ran 2x slower
     (measured: beam-25 ``generate`` 26.6 -> 22.4 ms for the quantile alone)."""
-    guided, wide = predictive.guided._replace(feasible=None), predictive.wide
-    unbounded = known_kind(cons, "bounds") is False  # then every interval is open: ndtri alone
-    if predictive.intervals is None:
-        g = jax.tree.map(lambda a: _dimension_major(a[:, None]), guided)  # (d, B, 1)
-        widen = jnp.where(wide, EXPLORE_NEAR_OBSTACLES, 1.0)
-        cand = _guided_draw(_dimension_major(u), g._replace(std=g.std * widen), unbounded)  # all B x R at once: no vmap
-    else:
-        pick = lambda a: jnp.where(wide, a[..., 1:2], a[..., 0:1])  # noqa: E731  (d, B, 2) -> (d, B, R)
-        both = jax.tree.map(_dimension_major, _both_widths(guided))  # std (d, B, 2), the rest (d, B, 1)
-        intervals = jax.tree.map(_dimension_major, predictive.intervals)
-        cand = _guided_quantile(_dimension_major(u), both._replace(std=pick(both.std)), jax.tree.map(pick, intervals),
-                                unbounded)  # fmt: skip
-    if _materialise():
-        cand = _materialised(cand, j)
+    cand = _candidates(_dimension_major(u), predictive, cons, j)
     obstacles = cons.obstacles
     end_effector = lambda x: _end_effector_major(x, norm, kinematics)  # noqa: E731
 
@@ -240,6 +227,54 @@ def score_predictive(u, predictive: BeamPredictive, mean, std, x_t, score, j, co
     return cand, ok, cand_logp, score[:, None] + cand_logp - penalty  # leading axis rounded differently under vmap
 
 
+def _candidates(u, predictive: BeamPredictive, cons, j):
+    """The candidates (d, B, R) drawn at dimension-major uniforms ``u`` (d, B, R) from the
+    step's :func:`beam_predictive` (the widened std where ``predictive.wide``)."""
+    guided, wide = predictive.guided._replace(feasible=None), predictive.wide
+    unbounded = known_kind(cons, "bounds") is False  # then every interval is open: ndtri alone
+    if predictive.intervals is None:
+        g = jax.tree.map(lambda a: _dimension_major(a[:, None]), guided)  # (d, B, 1)
+        widen = jnp.where(wide, EXPLORE_NEAR_OBSTACLES, 1.0)
+        cand = _guided_draw(u, g._replace(std=g.std * widen), unbounded)  # all B x R at once: no vmap
+    else:
+        pick = lambda a: jnp.where(wide, a[..., 1:2], a[..., 0:1])  # noqa: E731  (d, B, 2) -> (d, B, R)
+        both = jax.tree.map(_dimension_major, _both_widths(guided))  # std (d, B, 2), the rest (d, B, 1)
+        intervals = jax.tree.map(_dimension_major, predictive.intervals)
+        cand = _guided_quantile(u, both._replace(std=pick(both.std)), jax.tree.map(pick, intervals), unbounded)
+    return _materialised(cand, j) if _materialise() else cand
+
+
+# One beam-search step's candidates, scores, top-k and the chosen candidates' gathers as one
+# compiled CPU call (``cpu_kernel.beam_select``) rather than ~15 XLA ops around the quantile,
+# penalty and top-k calls, for end-effector models (no forward kinematics in the penalty); the
+# quantile in the call too where the program knows there are no bounds. False: off; True: on (an
+# error where the kernel cannot be built); None (the default): on CPUs where it builds. Read when
+# a program is traced.
+CPU_SELECT: bool | None = None
+
+
+def _cpu_select(kinematics) -> bool:
+    from guided_jax.decode import cpu_kernel
+
+    return kinematics is None and cpu_kernel.switched_on(CPU_SELECT, "CPU_SELECT")
+
+
+def select_candidates(u, predictive: BeamPredictive, mean, std, x_t, score, j, cons, norm, *, goal, horizon, k):
+    """:func:`score_predictive` and ``top_k`` of the totals as one call (``CPU_SELECT``) from the
+    dimension-major uniforms ``u`` (d, B, R): the ``k`` best totals, their flat indices (k,), the
+    candidates (k, d) and their log-densities (k,)."""
+    from guided_jax.decode import cpu_kernel
+
+    guided = predictive.guided
+    quantile = known_kind(cons, "bounds") is False  # open intervals: the call draws by ndtri(u) itself
+    samples = u if quantile else _candidates(u, predictive, cons, j)
+    return cpu_kernel.beam_select(
+        samples, guided.mean, guided.std, predictive.wide, mean, std, x_t, score, norm, goal, j, cons.obstacles,
+        quantile=quantile, horizon=horizon, lookahead=OBSTACLE_LOOKAHEAD, widen=EXPLORE_NEAR_OBSTACLES,
+        grow=1 + SEARCH_MARGIN, k=k,
+    )  # fmt: skip
+
+
 def score_draws(u, mean, std, x_t, x_prev, score, j, ncons, cons, norm, temperature, kinematics, *, goal, horizon):
     """:func:`score_candidates` from the candidates' uniform draws ``u`` (B, R, d)."""
     predictive = beam_predictive(mean, std, x_t, x_prev, j, ncons, cons, norm, temperature, kinematics, goal=goal,
@@ -257,9 +292,8 @@ def beam_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, z
     norm, decoder, S = model.normalizer, input_major(model.cvae.decoder), beams
     s, g = norm.encode(start), norm.encode(goal)
     ncons = _normalised(cons, norm.mean, norm.scale)
-    cache, mean, std = init_cache(decoder, z, s, g, horizon, horizon)
+    cache, mean, std = init_beams(decoder, z, s, g, horizon, horizon, S, weights)
     tile = lambda a: jnp.broadcast_to(a, (S, *jnp.shape(a)))  # noqa: E731
-    cache, mean, std = tile_beams(cache, S, decoder, weights), tile(mean), tile(std)
     x_t = x_prev = tile(s)
     # all beams start equal: only beam 0's candidates may continue from the first step (the
     # others' scores NEG keep theirs out of the top S; a mask per step was one more op per step)
@@ -270,6 +304,7 @@ def beam_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, z
     lineage = cache.ancestors is not None
     body = jnp.zeros((horizon - 2, S, s.shape[0]) if lineage else (S, horizon - 2, s.shape[0]))
     feasible = jnp.ones(S, bool)
+    fused = _cpu_select(kinematics)  # each step's selection as one compiled call
 
     def predictive(mean, std, x_t, x_prev, j):
         return beam_predictive(mean, std, x_t, x_prev, j, ncons, cons, norm, temperature, kinematics, goal=g,
@@ -278,15 +313,22 @@ def beam_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, z
     def step(state, inputs):
         cache, mean, std, x_t, x_prev, pred, score, logp, body, feasible = state
         j, u = inputs
-        cand, cand_ok, cand_logp, total = score_predictive(
-            u, pred, mean, std, x_t, score, j, cons, norm, kinematics, goal=g, horizon=horizon
-        )  # (S, S, d), (S, S), (S, S), (S, S)
-        top_score, index = top_k(total.reshape(-1), S)
-        parent = index // S
-        x = cand.reshape(-1, cand.shape[-1])[index]
+        if fused:  # u (d, S, S)
+            top_score, index, x, x_logp = select_candidates(u, pred, mean, std, x_t, score, j, cons, norm, goal=g,
+                                                            horizon=horizon, k=S)  # fmt: skip
+            parent = index // S
+            x_ok = pred.guided.feasible[parent]
+        else:
+            cand, cand_ok, cand_logp, total = score_predictive(
+                u, pred, mean, std, x_t, score, j, cons, norm, kinematics, goal=g, horizon=horizon
+            )  # (S, S, d), (S, S), (S, S), (S, S)
+            top_score, index = top_k(total.reshape(-1), S)
+            parent = index // S
+            x = cand.reshape(-1, cand.shape[-1])[index]
+            x_logp, x_ok = cand_logp.reshape(-1)[index], cand_ok.reshape(-1)[index]
         body = body.at[j - 1].set(x) if lineage else body[parent].at[:, j - 1].set(x)
-        logp = logp[parent] + cand_logp.reshape(-1)[index]
-        feasible = feasible[parent] & cand_ok.reshape(-1)[index]
+        logp = logp[parent] + x_logp
+        feasible = feasible[parent] & x_ok
         cache, mean, std = decode_beams(decoder, cache, x, parent)  # the parents' caches gathered in
         x_prev = x_t[parent]
         pred = predictive(mean, std, x, x_prev, j + 1)  # the next step's (carried: see BeamPredictive)
@@ -294,6 +336,8 @@ def beam_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, z
 
     steps = jnp.arange(1, horizon - 1)
     draws = jax.vmap(lambda k: step_draws(k, S, S, s.shape[0]))(jax.random.split(key, horizon - 2))
+    if fused:  # each step's draws dimension-major, as the call reads them: one transpose, not one per step
+        draws = jnp.moveaxis(draws, -1, 1)
     state = (cache, mean, std, x_t, x_prev, predictive(mean, std, x_t, x_prev, 1), score, logp, body, feasible)
     (cache, *_, score, logp, body, feasible), _ = jax.lax.scan(step, state, (steps, draws))
     best = jnp.argmax(score)

@@ -231,6 +231,20 @@ def init_cache(
     layers = len(decoder.layers)
     heads = decoder.layers[0].self_attention.attention.heads
     dim = decoder.embed.positions.shape[-1]
+    context_keys, context_values, context_out = _context(decoder, z)
+    zeros = jnp.zeros((heads, dim // heads, capacity))
+    horizon = jnp.asarray(horizon)
+    cache = DecoderCache(
+        keys=(zeros,) * layers, values=(zeros,) * layers, context_keys=context_keys, context_values=context_values,
+        context_out=context_out, length=jnp.asarray(0), previous=goal, goal=goal, horizon=horizon,
+    )  # fmt: skip
+    cache, _, _ = _advance(decoder, cache, goal, horizon - 1)
+    return _advance(decoder, cache, start, jnp.asarray(0))
+
+
+def _context(decoder: Decoder, z: Float[Array, "K m"]):
+    """The cross-attention keys and values onto z, (L, H, dh, K) each, and with one latent each
+    layer's cross-attention output (L, D) (zeros for K > 1)."""
     context = decoder.latent_in(z)
     ctx = [layer.cross_attention.attention.project_kv(context) for layer in decoder.layers]  # (K, H, dh)
     ctx = [(jnp.moveaxis(k, 0, -1), jnp.moveaxis(v, 0, -1)) for k, v in ctx]  # (H, dh, K)
@@ -238,17 +252,33 @@ def init_cache(
         context_out = jnp.stack([layer.cross_attention.attention.out(v[..., 0].reshape(-1))
                                  for layer, (_, v) in zip(decoder.layers, ctx, strict=True)])  # fmt: skip
     else:
-        context_out = jnp.zeros((layers, dim))
-    zeros = jnp.zeros((heads, dim // heads, capacity))
+        context_out = jnp.zeros((len(decoder.layers), decoder.embed.positions.shape[-1]))
+    return jnp.stack([k for k, _ in ctx]), jnp.stack([v for _, v in ctx]), context_out
+
+
+def init_beams(decoder: Decoder, z, start, goal, horizon, capacity: int, beams: int, weights=None):
+    """:func:`init_cache` then :func:`tile_beams` (``decoder`` input-major), and the predictive
+    mean and std of ``x_2`` tiled (beams, d); for the compiled CPU step (``CPU_KERNEL``) as one call
+    that writes only what the steps read (``cpu_kernel.beam_prefix``: beam 0's rows of positions 0
+    and 1; the XLA prefix and the broadcast into every beam cost ~0.6 ms at width 64 on this CPU)."""
+    tile = lambda a: jnp.broadcast_to(a, (beams, *jnp.shape(a)))  # noqa: E731
+    if not _cpu_kernel():
+        cache, mean, std = init_cache(decoder, z, start, goal, horizon, capacity)
+        return tile_beams(cache, beams, decoder, weights), tile(mean), tile(std)
+    from guided_jax.decode.cpu_kernel import beam_prefix, pack_decoder
+
+    weights = pack_decoder(decoder) if weights is None else weights
+    context_keys, context_values, context_out = _context(decoder, z)
+    context_values = jnp.swapaxes(context_values, -1, -2)  # latent-major, as the compiled step reads them
     horizon = jnp.asarray(horizon)
+    mean, std, kv = beam_prefix(decoder, weights, goal, start, horizon - 1, context_out, context_keys, context_values,
+                                beams=beams, capacity=capacity)  # fmt: skip
     cache = DecoderCache(
-        keys=(zeros,) * layers, values=(zeros,) * layers, context_keys=jnp.stack([k for k, _ in ctx]),
-        context_values=jnp.stack([v for _, v in ctx]), context_out=context_out, length=jnp.asarray(0),
-        previous=goal, goal=goal,
-        horizon=horizon,
+        keys=(kv,), values=(), context_keys=context_keys, context_values=context_values, context_out=context_out,
+        length=jnp.asarray(2), previous=tile(start), goal=goal, horizon=horizon,
+        ancestors=jnp.zeros((beams, capacity), jnp.int32), weights=weights,
     )  # fmt: skip
-    cache, _, _ = _advance(decoder, cache, goal, horizon - 1)
-    return _advance(decoder, cache, start, jnp.asarray(0))
+    return cache, tile(mean), tile(std)
 
 
 def decode_step(

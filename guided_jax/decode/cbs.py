@@ -63,7 +63,7 @@ import jax
 import jax.numpy as jnp
 
 from guided_jax.decode.beam import NEG, score_candidates, top_k
-from guided_jax.decode.cache import decode_beams, init_cache, tile_beams
+from guided_jax.decode.cache import decode_beams, init_beams
 from guided_jax.decode.constraints import Constraints
 from guided_jax.decode.generate import GenerateResult, _normalised, _satisfaction, _via_reached
 from guided_jax.model.attention import input_major
@@ -97,9 +97,8 @@ def cbs_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, z,
     ncons = _normalised(cons, norm.mean, norm.scale)
     free = eqx.tree_at(lambda c: c.via.active, ncons, jnp.zeros_like(ncons.via.active))  # no via factor
     via, n_via = cons.via, cons.via.active.sum()
-    cache, mean, std = init_cache(decoder, z, s, g, horizon, horizon)
+    cache, mean, std = init_beams(decoder, z, s, g, horizon, horizon, S, weights)
     tile = lambda a: jnp.broadcast_to(a, (S, *jnp.shape(a)))  # noqa: E731
-    cache, mean, std = tile_beams(cache, S, decoder, weights), tile(mean), tile(std)
     x_t = x_prev = tile(s)
     score, logp = jnp.zeros(S), jnp.zeros(S)
     body = jnp.zeros((S, horizon - 2, s.shape[0]))

@@ -33,8 +33,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-SOURCES = tuple(Path(__file__).with_name(name) for name in ("beam_step.cc", "swept_penalty.cc", "top_k.cc", "ndtri.cc"))
-HEADERS = tuple(Path(__file__).with_name(name) for name in ("ffi_common.h", "amx_dense.h"))
+SOURCES = tuple(
+    Path(__file__).with_name(name)
+    for name in ("beam_step.cc", "swept_penalty.cc", "top_k.cc", "ndtri.cc", "beam_select.cc")
+)
+HEADERS = tuple(
+    Path(__file__).with_name(name) for name in ("ffi_common.h", "amx_dense.h", "normal.h", "swept.h", "top_k.h")
+)
 
 
 # How many threads one call splits its beams (vmapped: its problems) over, the calling thread
@@ -63,6 +68,8 @@ PENALTY_TARGET = "guided_jax_swept_penalty"
 TOP_K_TARGET = "guided_jax_top_k"
 NDTRI_TARGET = "guided_jax_ndtri"
 PACK_TILES_TARGET = "guided_jax_pack_tiles"
+SELECT_TARGET = "guided_jax_beam_select"
+PREFIX_TARGET = "guided_jax_beam_prefix"
 # -fno-trapping-math lets the compiler vectorise min/max and floor (the exp); no reassociation
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-w", "-fno-trapping-math", "-fno-math-errno")
 if platform.machine().lower() in ("x86_64", "amd64"):
@@ -131,6 +138,8 @@ def available() -> bool:
         jax.ffi.register_ffi_target(TOP_K_TARGET, jax.ffi.pycapsule(library.GuidedJaxTopK), platform="cpu")
         jax.ffi.register_ffi_target(NDTRI_TARGET, jax.ffi.pycapsule(library.GuidedJaxNdtri), platform="cpu")
         jax.ffi.register_ffi_target(PACK_TILES_TARGET, jax.ffi.pycapsule(library.GuidedJaxPackTiles), platform="cpu")
+        jax.ffi.register_ffi_target(PREFIX_TARGET, jax.ffi.pycapsule(library.GuidedJaxBeamPrefix), platform="cpu")
+        jax.ffi.register_ffi_target(SELECT_TARGET, jax.ffi.pycapsule(library.GuidedJaxBeamSelect), platform="cpu")
     except (OSError, RuntimeError, AttributeError) as error:
         warnings.warn(f"the CPU beam-step kernel is unavailable ({error}); beam decoding runs as XLA ops", stacklevel=2)
         return False
@@ -299,6 +308,32 @@ def beam_step(decoder, weights, token, previous, parent, ancestors, goal, positi
     )  # fmt: skip
 
 
+def beam_prefix(decoder, weights, goal, start, time, context_out, context_keys, context_values, *, beams: int,
+                capacity: int):  # fmt: skip
+    """The goal (position 0, time index ``time``) and ``start`` (position 1) decoded for beam 0 of a
+    new cache (``beam_step.cc``'s ``BeamPrefixImpl``): returns the predictive mean, std (d,) of the
+    next sample and the cache (capacity, L, 2, beams, D), of which only beam 0's rows of positions 0
+    and 1 are written (the beams' ancestor tables must start at row 0; later positions are written
+    by the steps before they are read)."""
+    if not available():
+        raise RuntimeError("the CPU beam-step kernel is unavailable (see the warning)")
+    layer = decoder.layers[0]
+    d, L, D = goal.shape[-1], len(decoder.layers), decoder.embed.positions.shape[-1]
+    results = (
+        jax.ShapeDtypeStruct((d,), jnp.float32),
+        jax.ShapeDtypeStruct((d,), jnp.float32),
+        jax.ShapeDtypeStruct((capacity, L, 2, beams, D), jnp.float32),
+    )
+    attributes = dict(
+        **_decoder_attributes(decoder), latents=np.int64(context_keys.shape[-1]),
+        eps=np.float32(layer.self_attention.norm.eps), std_floor=np.float32(decoder.head.floor),
+    )  # fmt: skip
+    call = jax.ffi.ffi_call(PREFIX_TARGET, results, vmap_method="expand_dims")
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    return call(f32(weights), f32(goal), f32(start), jnp.asarray(time, jnp.int32), f32(context_out),
+                f32(context_keys), f32(context_values), **attributes)  # fmt: skip
+
+
 def _beam_step_call(results, attributes):
     """The FFI call with ``results`` (the last: the cache, aliased to the last argument), as a
     function whose ``jax.vmap`` passes every argument with the new leading axis, of the batch's
@@ -333,6 +368,33 @@ def swept_penalty(last, cand, after, spheres, grow: float) -> jax.Array:
     result = jax.ShapeDtypeStruct(cand.shape[1:], jnp.float32)
     call = jax.ffi.ffi_call(PENALTY_TARGET, result, vmap_method="expand_dims")
     return call(f32(last), f32(cand), f32(after), f32(spheres.center), radius, weight, active, grow=np.float32(grow))
+
+
+def beam_select(samples, guided_mean, guided_std, wide, mean, std, last, score, norm, goal, j, spheres, *,
+                quantile: bool, horizon: int, lookahead: int, widen: float, grow: float, k: int):  # fmt: skip
+    """One beam-search step's candidates, scores and top ``k`` as one call (``beam_select.cc``,
+    shapes there): ``samples`` (d, B, R) are uniform draws (``quantile``) or the candidates;
+    the guided predictive (B, d) per beam, ``wide`` (B, R), the model's ``mean``/``std`` (B, d), the
+    beams' ``last`` samples (B, d) and ``score`` (B,), the normaliser ``norm`` (end-effector points:
+    ``norm.decode``), ``goal`` (d,), the sample index ``j`` and the ``spheres``. Returns the ``k``
+    best totals (k,), their flat indices ``b * R + r`` (k,) int32, candidates (k, d) and log-densities
+    (k,)."""
+    if not available():
+        raise RuntimeError("the CPU beam-step kernel is unavailable (see the warning)")
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    d = samples.shape[-3]
+    radius = f32(spheres.radius)
+    weight, active = jnp.broadcast_to(f32(spheres.weight), radius.shape), f32(spheres.active)
+    results = (jax.ShapeDtypeStruct((k,), jnp.float32), jax.ShapeDtypeStruct((k,), jnp.int32),
+               jax.ShapeDtypeStruct((k, d), jnp.float32), jax.ShapeDtypeStruct((k,), jnp.float32))  # fmt: skip
+    call = jax.ffi.ffi_call(SELECT_TARGET, results, vmap_method="expand_dims")
+    scale, offset = (f32(jnp.broadcast_to(a, (d,))) for a in (norm.scale, norm.mean))
+    return call(
+        f32(samples), f32(guided_mean), f32(guided_std), jnp.asarray(wide, bool), f32(mean), f32(std),
+        jnp.log(f32(std)), f32(last), f32(score), scale, offset, f32(goal), jnp.asarray(j, jnp.int32),
+        f32(spheres.center), radius, weight, active, quantile=np.int64(quantile), horizon=np.int64(horizon),
+        lookahead=np.int64(lookahead), widen=np.float32(widen), grow=np.float32(grow),
+    )  # fmt: skip
 
 
 def top_k(values, k: int) -> tuple[jax.Array, jax.Array]:

@@ -839,6 +839,71 @@ ffi::Error BeamStepImpl(ffi::AnyBuffer weights, ffi::AnyBuffer token, ffi::AnyBu
   return ffi::Error::Success();
 }
 
+// The cache of B beams that all hold the goal (position 0) and the start (position 1), and the
+// predictive of the sample after the start: cache.py's `init_cache` and `_kernel_layout` in one
+// call. The two steps run for beam 0 alone and write only its rows of positions 0 and 1: every
+// beam's ancestor table starts at row 0, so no beam reads another row there, and no step reads a
+// position at or after its own, so the rest of the cache is left as XLA allocated it (the
+// broadcast of beam 0's rows into the others cost ~0.3 ms of a ~10 ms beam-25 generate).
+//   weights (W,) f32, goal, start (d,) f32, time () s32: the goal's time index (horizon - 1),
+//   context_out, context_keys, context_values: as beam_step's
+// Results: mean, std (d,) f32; cache (S, L, 2, B, D) f32 (positions 0 and 1 of beam 0 written).
+ffi::Error BeamPrefixImpl(ffi::AnyBuffer weights, ffi::AnyBuffer goal, ffi::AnyBuffer start, ffi::AnyBuffer time,
+                          ffi::AnyBuffer context_out, ffi::AnyBuffer context_keys, ffi::AnyBuffer context_values,
+                          ffi::Result<ffi::AnyBuffer> mean, ffi::Result<ffi::AnyBuffer> std_out,
+                          ffi::Result<ffi::AnyBuffer> cache_out, int64_t dim, int64_t heads, int64_t layers,
+                          int64_t hidden, int64_t latents, int64_t max_horizon, int64_t velocity, int64_t goal_offset,
+                          int64_t pre_norm, float eps, float std_floor) {
+  const auto gdims = goal.dimensions(), cdims = cache_out->dimensions();
+  if (gdims.size() < 1 || cdims.size() < 5) return ffi::Error::InvalidArgument("beam_prefix: goal (d,) and cache (S, L, 2, B, D) expected");
+  Dims m = decoder_dims(gdims[gdims.size() - 1], dim, heads, layers, hidden, max_horizon, velocity, goal_offset, pre_norm);
+  const size_t rank = cdims.size();
+  m.beams = cdims[rank - 2], m.capacity = cdims[rank - 5];
+  m.latents = latents, m.eps = eps, m.std_floor = std_floor;
+  if (m.heads > 256 || m.dim > 1024) return ffi::Error::InvalidArgument("beam_prefix: at most 256 heads and width 1024");
+  const int64_t B = m.beams, d = m.data_dim, S = m.capacity, D = m.dim, L = m.layers, K = m.latents;
+  if (cdims[rank - 4] != L || cdims[rank - 3] != 2 || cdims[rank - 1] != D || S < 2)
+    return ffi::Error::InvalidArgument("beam_prefix: the cache's shape does not match the dims");
+  Batching batch;
+  const auto mdims = mean->dimensions();
+  for (size_t a = 0; a + 1 < mdims.size(); ++a) batch.shape.push_back(mdims[a]), batch.count *= mdims[a];
+  const auto wdims = weights.dimensions();
+  const int64_t wsize = wdims[wdims.size() - 1];
+  const Input inputs[] = {{weights, 1, wsize},       {goal, 1, d},        {start, 1, d},
+                          {time, 0, 1, ffi::DataType::S32}, {context_out, 2, L * D}, {context_keys, 4, L * D * K},
+                          {context_values, 4, L * D * K}};
+  if (!inputs_fit(batch, inputs))
+    return ffi::Error::InvalidArgument("beam_prefix: an input's type or shape does not match the dims or batch");
+  thread_local Scratch scratch;
+  scratch.reserve(m);
+  const FlushDenormals flush;
+  std::vector<int32_t> ancestors(S, 0), ancestors_out(S);
+  const int32_t parent = 0;
+  std::vector<float> unused(2 * d);
+  const float* read_from = nullptr;
+  Weights w;
+  for (int64_t n = 0; n < batch.count; ++n) {
+    int64_t at[7];
+    batch_offsets(batch, inputs, n, at);
+    if (weights.typed_data<float>() + at[0] != read_from) {
+      read_from = weights.typed_data<float>() + at[0];
+      w = read_weights(m, read_from, wsize);
+      if (w.size != wsize) return ffi::Error::InvalidArgument("beam_prefix: the packed weights do not match the dims");
+    }
+    const int32_t t = time.typed_data<int32_t>()[at[3]];
+    if (t < 0 || t >= m.max_horizon) return ffi::Error::InvalidArgument("beam_prefix: time index out of range");
+    const float *g = goal.typed_data<float>() + at[1], *x1 = start.typed_data<float>() + at[2];
+    const float *co = context_out.typed_data<float>() + at[4], *ck = context_keys.typed_data<float>() + at[5];
+    const float* cv = context_values.typed_data<float>() + at[6];
+    float* cache = cache_out->typed_data<float>() + n * S * L * 2 * B * D;
+    beam_step(m, w, g, g, &parent, ancestors.data(), g, 0, t, co, ck, cv, cache, unused.data(), unused.data() + d,
+              ancestors_out.data(), cache, 0, 1, scratch);  // the goal at position 0, time index `t`
+    beam_step(m, w, x1, g, &parent, ancestors.data(), g, 1, 0, co, ck, cv, cache, mean->typed_data<float>() + n * d,
+              std_out->typed_data<float>() + n * d, ancestors_out.data(), cache + L * 2 * B * D, 0, 1, scratch);
+  }
+  return ffi::Error::Success();
+}
+
 // packed (..., W') = the float32 weights (..., W) padded to a multiple of 16 floats, then the tile
 // blocks of each product of a tile shape (amx_dense.h), for read_weights to find.
 ffi::Error PackTilesImpl(ffi::AnyBuffer weights, ffi::Result<ffi::AnyBuffer> packed, int64_t data_dim, int64_t dim,
@@ -924,6 +989,30 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GuidedJaxBeamStep, BeamStepImpl,
                                   .Attr<float>("std_floor")
                                   .Attr<int64_t>("threads")
                                   .Ctx<ffi::ThreadPool>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GuidedJaxBeamPrefix, BeamPrefixImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()  // weights
+                                  .Arg<ffi::AnyBuffer>()  // goal
+                                  .Arg<ffi::AnyBuffer>()  // start
+                                  .Arg<ffi::AnyBuffer>()  // time
+                                  .Arg<ffi::AnyBuffer>()  // context_out
+                                  .Arg<ffi::AnyBuffer>()  // context_keys
+                                  .Arg<ffi::AnyBuffer>()  // context_values
+                                  .Ret<ffi::AnyBuffer>()  // mean
+                                  .Ret<ffi::AnyBuffer>()  // std
+                                  .Ret<ffi::AnyBuffer>()  // cache
+                                  .Attr<int64_t>("dim")
+                                  .Attr<int64_t>("heads")
+                                  .Attr<int64_t>("layers")
+                                  .Attr<int64_t>("hidden")
+                                  .Attr<int64_t>("latents")
+                                  .Attr<int64_t>("max_horizon")
+                                  .Attr<int64_t>("velocity")
+                                  .Attr<int64_t>("goal_offset")
+                                  .Attr<int64_t>("pre_norm")
+                                  .Attr<float>("eps")
+                                  .Attr<float>("std_floor"));
 
 // Whether the kernel multiplies on AMX tiles here (built for a CPU with them, and Linux lets
 // this process use them): pack_decoder appends the tile blocks only then.

@@ -1,0 +1,188 @@
+// One beam-search step's candidates, scores and selection as one XLA FFI call on CPU
+// (GuidedJaxBeamSelect): what guided_jax/decode/beam.py's `score_predictive`, `top_k` and the
+// gathers of the chosen candidates compute for an end-effector model, in one pass instead of
+// ~15 small XLA ops (the normal quantile, the swept-step sphere penalty and the top-k were
+// already calls; the ops between them cost as much).
+//   samples (d, B, R) f32   quantile = 1: the candidates' uniform draws u; quantile = 0: the
+//                           candidates themselves (drawn by XLA: bounded predictives)
+//   gmean, gstd (B, d) f32  each beam's guided predictive (std 0: a via point, the mean itself)
+//   wide (B, R) pred        candidates drawn with the guided std times `widen`
+//   mean, std, log_std (B, d) f32   the model's predictive, whose log-density scores the
+//                           candidates (log std from XLA: its log, so that totals equal XLA's bit for bit)
+//   last (B, d) f32         each beam's last sample
+//   score (B,) f32          each beam's score so far
+//   scale, offset (d,) f32  the normalisation: end-effector point (m) = x * scale + offset
+//   goal (d,) f32           the last sample, where the step after sample `horizon - 2` leads
+//   step () s32             j, the index of the sample drawn
+//   center (O, 3), radius (O,), weight (O,), active (O,) f32: the spheres (swept.h)
+// Per candidate (b, r): x = gmean + gstd' ndtri(u) (gstd' = gstd, times `widen` where wide), its
+// log-density under N(mean, std²) summed over d, and total = score + log-density - penalty, the
+// penalty of the step last -> x and of the step after it, x + a (x - last) with
+// a = clip(horizon - 2 - j, 0, lookahead) (the goal from j = horizon - 2 on), spheres grown `grow`
+// times. Results: the k best totals (k,) f32, their flat indices b R + r (k,) s32 (ties to the
+// lower index: lax.top_k's order), their candidates (k, d) f32 and log-densities (k,) f32.
+// Leading axes of any input are vmap's batch (broadcast where of size 1).
+
+#include "normal.h"
+#include "swept.h"
+#include "top_k.h"
+
+namespace {
+
+using namespace guided_jax;
+
+constexpr float kHalfLog2Pi = 0.918938533204672742f;
+
+struct Select {
+  int64_t d, B, R, O, k, horizon, lookahead;
+  bool quantile;
+  float widen, grow;
+};
+
+struct Scratch {
+  std::vector<float> cand, ends, total, logp, penalty;  // cand (d, N); ends: last (3, B), cand and after (3, N) points
+  std::vector<uint64_t> best;
+};
+
+void beam_select(const Select& c, const float* samples, const float* gmean, const float* gstd, const bool* wide,
+                 const float* mean, const float* std_, const float* log_std, const float* last, const float* score, const float* scale,
+                 const float* offset, const float* goal, int64_t j, const float* center, const float* radius,
+                 const float* weight, const float* active, float* top, int32_t* index, float* x_out, float* logp_out,
+                 Scratch& s) {
+  const int64_t d = c.d, B = c.B, R = c.R, N = B * R;
+  s.cand.resize(d * N), s.total.resize(N), s.logp.resize(N), s.best.resize(c.k);
+  float* cand = s.cand.data();
+  if (c.quantile) {
+    ndtri_all(samples, d * N, cand);  // one flat loop: it vectorises (a loop over a row of R did not)
+    for (int64_t i = 0; i < d; ++i)
+      for (int64_t b = 0; b < B; ++b) {
+        const float m = gmean[b * d + i], sd = gstd[b * d + i], wider = sd * c.widen;
+        float* x = cand + (i * B + b) * R;
+        const bool* w = wide + b * R;
+        for (int64_t r = 0; r < R; ++r) {
+          const float spread = w[r] ? wider : sd;
+          x[r] = spread > 0.0f ? m + spread * x[r] : m;
+        }
+      }
+  } else {
+    std::copy(samples, samples + d * N, cand);
+  }
+  // log-densities, summed over d in order as XLA's reduction does
+  float* logp = s.logp.data();
+  std::fill(logp, logp + N, 0.0f);
+  for (int64_t i = 0; i < d; ++i)
+    for (int64_t b = 0; b < B; ++b) {
+      const float m = mean[b * d + i], sd = std_[b * d + i], log_sd = log_std[b * d + i];
+      const float* x = cand + (i * B + b) * R;
+      for (int64_t r = 0; r < R; ++r) {
+        const float z = (x[r] - m) / sd;
+        logp[b * R + r] += 0.5f * (z * z) + log_sd + kHalfLog2Pi;
+      }
+    }
+  float* total = s.total.data();
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t r = 0; r < R; ++r) {
+      logp[b * R + r] = -logp[b * R + r];
+      total[b * R + r] = score[b] + logp[b * R + r];
+    }
+  bool any_active = false;
+  for (int64_t o = 0; o < c.O; ++o) any_active |= active[o] != 0.0f;
+  if (any_active) {  // end-effector points, coordinate-major, then the swept penalty of both steps
+    s.ends.resize(3 * (B + 2 * N));
+    float *ee_last = s.ends.data(), *ee_cand = ee_last + 3 * B, *ee_after = ee_cand + 3 * N;
+    const bool to_goal = j >= c.horizon - 2;
+    const float ahead = static_cast<float>(std::min(std::max<int64_t>(c.horizon - 2 - j, 0), c.lookahead));
+    for (int64_t i = 0; i < 3; ++i)
+      for (int64_t b = 0; b < B; ++b) {
+        const float xt = last[b * d + i], sc = scale[i], of = offset[i], end = goal[i] * sc + of;
+        ee_last[i * B + b] = xt * sc + of;
+        const float* x = cand + (i * B + b) * R;
+        float *p = ee_cand + (i * B + b) * R, *q = ee_after + (i * B + b) * R;
+        for (int64_t r = 0; r < R; ++r) {
+          p[r] = x[r] * sc + of;
+          q[r] = to_goal ? end : (x[r] + ahead * (x[r] - xt)) * sc + of;
+        }
+      }
+    s.penalty.resize(N);
+    swept_penalty(ee_last, ee_cand, ee_after, center, radius, weight, active, B, R, c.O, c.grow, s.penalty.data());
+    for (int64_t n = 0; n < N; ++n) total[n] -= s.penalty[n];
+  }
+  top_k_row(total, N, c.k, top, index, s.best.data());
+  for (int64_t t = 0; t < c.k; ++t) {
+    const int64_t n = index[t];
+    for (int64_t i = 0; i < d; ++i) x_out[t * d + i] = cand[i * N + n];
+    logp_out[t] = logp[n];
+  }
+}
+
+ffi::Error BeamSelectImpl(ffi::AnyBuffer samples, ffi::AnyBuffer gmean, ffi::AnyBuffer gstd, ffi::AnyBuffer wide,
+                          ffi::AnyBuffer mean, ffi::AnyBuffer std_, ffi::AnyBuffer log_std, ffi::AnyBuffer last, ffi::AnyBuffer score,
+                          ffi::AnyBuffer scale, ffi::AnyBuffer offset, ffi::AnyBuffer goal, ffi::AnyBuffer step,
+                          ffi::AnyBuffer center, ffi::AnyBuffer radius, ffi::AnyBuffer weight, ffi::AnyBuffer active,
+                          ffi::Result<ffi::AnyBuffer> top, ffi::Result<ffi::AnyBuffer> index,
+                          ffi::Result<ffi::AnyBuffer> x, ffi::Result<ffi::AnyBuffer> logp, int64_t quantile,
+                          int64_t horizon, int64_t lookahead, float widen, float grow) {
+  const auto sdims = samples.dimensions(), odims = radius.dimensions(), tdims = top->dimensions();
+  if (sdims.size() < 3 || odims.size() < 1 || tdims.size() < 1)
+    return ffi::Error::InvalidArgument("beam_select: samples (d, B, R), radius (O,) and top (k,) expected");
+  const size_t rank = sdims.size();
+  Select c{sdims[rank - 3], sdims[rank - 2], sdims[rank - 1], odims[odims.size() - 1], tdims[tdims.size() - 1],
+           horizon, lookahead, quantile != 0, widen, grow};
+  const int64_t d = c.d, B = c.B, R = c.R, O = c.O;
+  if (c.k < 1 || c.k > B * R || B * R > 0x7FFFFFFF)
+    return ffi::Error::InvalidArgument("beam_select: need 1 <= k <= B R < 2^31");
+  if (O > 0 && d != 3) return ffi::Error::InvalidArgument("beam_select: spheres need end-effector points (d = 3)");
+  Batching batch;
+  for (size_t a = 0; a + 1 < tdims.size(); ++a) batch.shape.push_back(tdims[a]), batch.count *= tdims[a];
+  const auto s32 = ffi::DataType::S32, pred = ffi::DataType::PRED;
+  const Input inputs[] = {{samples, 3, d * B * R}, {gmean, 2, B * d},   {gstd, 2, B * d},  {wide, 2, B * R, pred},
+                          {mean, 2, B * d},        {std_, 2, B * d},    {log_std, 2, B * d}, {last, 2, B * d},
+                          {score, 1, B},           {scale, 1, d},       {offset, 1, d},    {goal, 1, d},
+                          {step, 0, 1, s32},       {center, 2, 3 * O},  {radius, 1, O},    {weight, 1, O},
+                          {active, 1, O}};
+  if (!inputs_fit(batch, inputs))
+    return ffi::Error::InvalidArgument("beam_select: an input's type or shape does not match the beams, spheres or batch");
+  thread_local Scratch scratch;
+  const FlushDenormals flush;
+  for (int64_t n = 0; n < batch.count; ++n) {
+    int64_t at[17];
+    batch_offsets(batch, inputs, n, at);
+    const auto f = [&](int i) { return inputs[i].buffer.typed_data<float>() + at[i]; };
+    beam_select(c, f(0), f(1), f(2), wide.typed_data<bool>() + at[3], f(4), f(5), f(6), f(7), f(8), f(9), f(10), f(11),
+                step.typed_data<int32_t>()[at[12]], f(13), f(14), f(15), f(16), top->typed_data<float>() + n * c.k,
+                index->typed_data<int32_t>() + n * c.k, x->typed_data<float>() + n * c.k * d,
+                logp->typed_data<float>() + n * c.k, scratch);
+  }
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GuidedJaxBeamSelect, BeamSelectImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()  // samples
+                                  .Arg<ffi::AnyBuffer>()  // gmean
+                                  .Arg<ffi::AnyBuffer>()  // gstd
+                                  .Arg<ffi::AnyBuffer>()  // wide
+                                  .Arg<ffi::AnyBuffer>()  // mean
+                                  .Arg<ffi::AnyBuffer>()  // std
+                                  .Arg<ffi::AnyBuffer>()  // log_std
+                                  .Arg<ffi::AnyBuffer>()  // last
+                                  .Arg<ffi::AnyBuffer>()  // score
+                                  .Arg<ffi::AnyBuffer>()  // scale
+                                  .Arg<ffi::AnyBuffer>()  // offset
+                                  .Arg<ffi::AnyBuffer>()  // goal
+                                  .Arg<ffi::AnyBuffer>()  // step
+                                  .Arg<ffi::AnyBuffer>()  // center
+                                  .Arg<ffi::AnyBuffer>()  // radius
+                                  .Arg<ffi::AnyBuffer>()  // weight
+                                  .Arg<ffi::AnyBuffer>()  // active
+                                  .Ret<ffi::AnyBuffer>()  // top
+                                  .Ret<ffi::AnyBuffer>()  // index
+                                  .Ret<ffi::AnyBuffer>()  // x
+                                  .Ret<ffi::AnyBuffer>()  // logp
+                                  .Attr<int64_t>("quantile")
+                                  .Attr<int64_t>("horizon")
+                                  .Attr<int64_t>("lookahead")
+                                  .Attr<float>("widen")
+                                  .Attr<float>("grow"));
