@@ -261,13 +261,13 @@ def _cpu_select(kinematics) -> bool:
 
 def select_candidates(u, predictive: BeamPredictive, mean, std, x_t, score, j, cons, norm, *, goal, horizon, k):
     """:func:`score_predictive` and ``top_k`` of the totals as one call (``CPU_SELECT``) from the
-    dimension-major uniforms ``u`` (d, B, R): the ``k`` best totals, their flat indices (k,), the
-    candidates (k, d) and their log-densities (k,)."""
+    uniforms ``u`` (B, R, d): the ``k`` best totals, their flat indices (k,), the candidates (k, d)
+    and their log-densities (k,)."""
     from guided_jax.decode import cpu_kernel
 
     guided = predictive.guided
     quantile = known_kind(cons, "bounds") is False  # open intervals: the call draws by ndtri(u) itself
-    samples = u if quantile else _candidates(u, predictive, cons, j)
+    samples = u if quantile else jnp.moveaxis(_candidates(_dimension_major(u), predictive, cons, j), 0, -1)
     return cpu_kernel.beam_select(
         samples, guided.mean, guided.std, predictive.wide, mean, std, x_t, score, norm, goal, j, cons.obstacles,
         quantile=quantile, horizon=horizon, lookahead=OBSTACLE_LOOKAHEAD, widen=EXPLORE_NEAR_OBSTACLES,
@@ -313,7 +313,7 @@ def beam_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, z
     def step(state, inputs):
         cache, mean, std, x_t, x_prev, pred, score, logp, body, feasible = state
         j, u = inputs
-        if fused:  # u (d, S, S)
+        if fused:
             top_score, index, x, x_logp = select_candidates(u, pred, mean, std, x_t, score, j, cons, norm, goal=g,
                                                             horizon=horizon, k=S)  # fmt: skip
             parent = index // S
@@ -336,8 +336,6 @@ def beam_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, z
 
     steps = jnp.arange(1, horizon - 1)
     draws = jax.vmap(lambda k: step_draws(k, S, S, s.shape[0]))(jax.random.split(key, horizon - 2))
-    if fused:  # each step's draws dimension-major, as the call reads them: one transpose, not one per step
-        draws = jnp.moveaxis(draws, -1, 1)
     state = (cache, mean, std, x_t, x_prev, predictive(mean, std, x_t, x_prev, 1), score, logp, body, feasible)
     (cache, *_, score, logp, body, feasible), _ = jax.lax.scan(step, state, (steps, draws))
     best = jnp.argmax(score)

@@ -373,7 +373,7 @@ def swept_penalty(last, cand, after, spheres, grow: float) -> jax.Array:
 def beam_select(samples, guided_mean, guided_std, wide, mean, std, last, score, norm, goal, j, spheres, *,
                 quantile: bool, horizon: int, lookahead: int, widen: float, grow: float, k: int):  # fmt: skip
     """One beam-search step's candidates, scores and top ``k`` as one call (``beam_select.cc``,
-    shapes there): ``samples`` (d, B, R) are uniform draws (``quantile``) or the candidates;
+    shapes there): ``samples`` (B, R, d) are uniform draws (``quantile``) or the candidates;
     the guided predictive (B, d) per beam, ``wide`` (B, R), the model's ``mean``/``std`` (B, d), the
     beams' ``last`` samples (B, d) and ``score`` (B,), the normaliser ``norm`` (end-effector points:
     ``norm.decode``), ``goal`` (d,), the sample index ``j`` and the ``spheres``. Returns the ``k``
@@ -382,7 +382,7 @@ def beam_select(samples, guided_mean, guided_std, wide, mean, std, last, score, 
     if not available():
         raise RuntimeError("the CPU beam-step kernel is unavailable (see the warning)")
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
-    d = samples.shape[-3]
+    d = samples.shape[-1]
     radius = f32(spheres.radius)
     weight, active = jnp.broadcast_to(f32(spheres.weight), radius.shape), f32(spheres.active)
     results = (jax.ShapeDtypeStruct((k,), jnp.float32), jax.ShapeDtypeStruct((k,), jnp.int32),

@@ -3,7 +3,7 @@
 // gathers of the chosen candidates compute for an end-effector model, in one pass instead of
 // ~15 small XLA ops (the normal quantile, the swept-step sphere penalty and the top-k were
 // already calls; the ops between them cost as much).
-//   samples (d, B, R) f32   quantile = 1: the candidates' uniform draws u; quantile = 0: the
+//   samples (B, R, d) f32   quantile = 1: the candidates' uniform draws u; quantile = 0: the
 //                           candidates themselves (drawn by XLA: bounded predictives)
 //   gmean, gstd (B, d) f32  each beam's guided predictive (std 0: a via point, the mean itself)
 //   wide (B, R) pred        candidates drawn with the guided std times `widen`
@@ -40,7 +40,7 @@ struct Select {
 };
 
 struct Scratch {
-  std::vector<float> cand, ends, total, logp, penalty;  // cand (d, N); ends: last (3, B), cand and after (3, N) points
+  std::vector<float> q, cand, ends, total, logp, penalty;  // q (N, d); cand (d, N); ends: last (3, B), cand, after (3, N)
   std::vector<uint64_t> best;
 };
 
@@ -50,23 +50,28 @@ void beam_select(const Select& c, const float* samples, const float* gmean, cons
                  const float* weight, const float* active, float* top, int32_t* index, float* x_out, float* logp_out,
                  Scratch& s) {
   const int64_t d = c.d, B = c.B, R = c.R, N = B * R;
-  s.cand.resize(d * N), s.total.resize(N), s.logp.resize(N), s.best.resize(c.k);
-  float* cand = s.cand.data();
+  s.q.resize(d * N), s.cand.resize(d * N), s.total.resize(N), s.logp.resize(N), s.best.resize(c.k);
+  float* cand = s.cand.data();  // dimension-major from here on: the loops below run along candidates
+  const float* q = samples;
   if (c.quantile) {
-    ndtri_all(samples, d * N, cand);  // one flat loop: it vectorises (a loop over a row of R did not)
-    for (int64_t i = 0; i < d; ++i)
-      for (int64_t b = 0; b < B; ++b) {
-        const float m = gmean[b * d + i], sd = gstd[b * d + i], wider = sd * c.widen;
-        float* x = cand + (i * B + b) * R;
-        const bool* w = wide + b * R;
-        for (int64_t r = 0; r < R; ++r) {
-          const float spread = w[r] ? wider : sd;
-          x[r] = spread > 0.0f ? m + spread * x[r] : m;
-        }
-      }
-  } else {
-    std::copy(samples, samples + d * N, cand);
+    ndtri_all(samples, d * N, s.q.data());  // one flat loop: it vectorises (a loop over a row of R did not)
+    q = s.q.data();
   }
+  for (int64_t i = 0; i < d; ++i)
+    for (int64_t b = 0; b < B; ++b) {
+      const float m = gmean[b * d + i], sd = gstd[b * d + i], wider = sd * c.widen;
+      const float* from = q + b * R * d + i;
+      float* x = cand + (i * B + b) * R;
+      const bool* w = wide + b * R;
+      if (!c.quantile) {
+        for (int64_t r = 0; r < R; ++r) x[r] = from[r * d];
+        continue;
+      }
+      for (int64_t r = 0; r < R; ++r) {
+        const float spread = w[r] ? wider : sd;
+        x[r] = spread > 0.0f ? m + spread * from[r * d] : m;
+      }
+    }
   // log-densities, summed over d in order as XLA's reduction does
   float* logp = s.logp.data();
   std::fill(logp, logp + N, 0.0f);
@@ -124,9 +129,9 @@ ffi::Error BeamSelectImpl(ffi::AnyBuffer samples, ffi::AnyBuffer gmean, ffi::Any
                           int64_t horizon, int64_t lookahead, float widen, float grow) {
   const auto sdims = samples.dimensions(), odims = radius.dimensions(), tdims = top->dimensions();
   if (sdims.size() < 3 || odims.size() < 1 || tdims.size() < 1)
-    return ffi::Error::InvalidArgument("beam_select: samples (d, B, R), radius (O,) and top (k,) expected");
+    return ffi::Error::InvalidArgument("beam_select: samples (B, R, d), radius (O,) and top (k,) expected");
   const size_t rank = sdims.size();
-  Select c{sdims[rank - 3], sdims[rank - 2], sdims[rank - 1], odims[odims.size() - 1], tdims[tdims.size() - 1],
+  Select c{sdims[rank - 1], sdims[rank - 3], sdims[rank - 2], odims[odims.size() - 1], tdims[tdims.size() - 1],
            horizon, lookahead, quantile != 0, widen, grow};
   const int64_t d = c.d, B = c.B, R = c.R, O = c.O;
   if (c.k < 1 || c.k > B * R || B * R > 0x7FFFFFFF)

@@ -896,6 +896,7 @@ ffi::Error BeamPrefixImpl(ffi::AnyBuffer weights, ffi::AnyBuffer goal, ffi::AnyB
     const float *co = context_out.typed_data<float>() + at[4], *ck = context_keys.typed_data<float>() + at[5];
     const float* cv = context_values.typed_data<float>() + at[6];
     float* cache = cache_out->typed_data<float>() + n * S * L * 2 * B * D;
+    const TileScope tiles(w.tiles);  // one row on tiles: their blocks are the ones the steps keep warm
     beam_step(m, w, g, g, &parent, ancestors.data(), g, 0, t, co, ck, cv, cache, unused.data(), unused.data() + d,
               ancestors_out.data(), cache, 0, 1, scratch);  // the goal at position 0, time index `t`
     beam_step(m, w, x1, g, &parent, ancestors.data(), g, 1, 0, co, ck, cv, cache, mean->typed_data<float>() + n * d,
