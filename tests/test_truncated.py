@@ -206,6 +206,28 @@ def test_unrolled_threefry_draws_what_jax_random_draws(shape):
     np.testing.assert_array_equal(jnp.concatenate(hashed), reference)
 
 
+@pytest.mark.parametrize("num, shape", [(1, (7,)), (2, (32, 4)), (62, (1, 16))])
+def test_unrolled_split_and_normal_are_jax_randoms(num, shape):
+    """``threefry.split`` and ``threefry.normal`` equal ``jax.random.split`` / ``normal`` bit for
+    bit under jit and vmap, for typed and legacy keys (whose split stays legacy key data)."""
+
+    def both(key):
+        return (threefry.split(key, num), jax.random.split(key, num), threefry.normal(key, shape),
+                jax.random.normal(key, shape))  # fmt: skip
+
+    data = lambda k: jax.random.key_data(k) if jax.dtypes.issubdtype(k.dtype, jax.dtypes.prng_key) else k  # noqa: E731
+    for key in (jax.random.key(11), jax.random.PRNGKey(12), jax.random.key(2**31 + 5)):
+        for run, keys in ((jax.jit(both), key), (jax.jit(jax.vmap(both)), jax.random.split(key, 3))):
+            ours_split, split, ours_normal, normal = run(keys)
+            assert ours_split.dtype == split.dtype and ours_split.shape == split.shape
+            np.testing.assert_array_equal(data(ours_split), data(split))
+            np.testing.assert_array_equal(ours_normal, normal)
+    with jax.threefry_partitionable(False):  # the other stream: jax.random's own
+        key = jax.random.key(4)
+        np.testing.assert_array_equal(data(threefry.split(key, 3)), data(jax.random.split(key, 3)))
+        np.testing.assert_array_equal(threefry.normal(key, (5,)), jax.random.normal(key, (5,)))
+
+
 def test_other_key_implementations_and_streams_fall_back_to_jax_random():
     key = jax.random.key(3, impl="rbg")
     reference = jax.random.uniform(key, (4, 3), minval=1e-7, maxval=1.0)

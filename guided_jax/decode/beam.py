@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool
 
+from guided_jax.decode import threefry
 from guided_jax.decode.cache import decode_beams, init_beams
 from guided_jax.decode.constraints import SEARCH_MARGIN, Constraints, known_kind
 from guided_jax.decode.generate import (
@@ -335,7 +336,7 @@ def beam_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, z
         return (cache, mean, std, x, x_prev, pred, top_score, logp, body, feasible), None
 
     steps = jnp.arange(1, horizon - 1)
-    draws = jax.vmap(lambda k: step_draws(k, S, S, s.shape[0]))(jax.random.split(key, horizon - 2))
+    draws = jax.vmap(lambda k: step_draws(k, S, S, s.shape[0]))(threefry.split(key, horizon - 2))
     state = (cache, mean, std, x_t, x_prev, predictive(mean, std, x_t, x_prev, 1), score, logp, body, feasible)
     (cache, *_, score, logp, body, feasible), _ = jax.lax.scan(step, state, (steps, draws))
     best = jnp.argmax(score)

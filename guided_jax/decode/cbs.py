@@ -62,6 +62,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from guided_jax.decode import threefry
 from guided_jax.decode.beam import NEG, score_candidates, top_k
 from guided_jax.decode.cache import decode_beams, init_beams
 from guided_jax.decode.constraints import Constraints
@@ -112,7 +113,7 @@ def cbs_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, z,
         if S == 1:  # the controlled candidate uses the step key as plain sampling does
             k_ctrl, k_free = k[None, None], jax.random.fold_in(k, 1)[None, None]
         else:
-            keys = jax.random.split(k, S * R).reshape(S, R)
+            keys = threefry.split(k, S * R).reshape(S, R)
             k_ctrl, k_free = keys[:, :1], keys[:, 1:]
         args = (mean, std, x_t, x_prev, score, j)
         reach = dict(goal=g, horizon=horizon)
@@ -140,7 +141,7 @@ def cbs_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, z,
         return (cache, mean, std, x, x_t[parent], score, logp, body, feasible, met, alive), None
 
     steps = jnp.arange(1, horizon - 1)
-    keys = jax.random.split(key, horizon - 2)
+    keys = threefry.split(key, horizon - 2)
     state = (cache, mean, std, x_t, x_prev, score, logp, body, feasible, met, alive)
     state, _ = jax.lax.scan(step, state, (steps, keys))
     _, _, _, _, _, score, logp, body, feasible, met, alive = state

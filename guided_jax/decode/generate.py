@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
+from guided_jax.decode import threefry
 from guided_jax.decode.cache import decode_step, init_cache
 from guided_jax.decode.constraints import (
     Box,
@@ -247,7 +248,7 @@ def latent(model: TrajectoryModel, start, goal, key, demo, horizon: int, use_dem
     if use_demo:
         return cvae.posterior(norm.encode(demo))[0]
     mean, std = cvae.prior(norm.encode(start), norm.encode(goal), horizon)
-    return mean + std * jax.random.normal(key, mean.shape)
+    return mean + std * threefry.normal(key, mean.shape)
 
 
 @functools.partial(jax.jit, static_argnames=("horizon",))
@@ -269,7 +270,7 @@ def plain_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, 
         return (cache, next_mean, next_std, x, x_t), (x, logp, feasible)
 
     steps = jnp.arange(1, horizon - 1)
-    draws = jax.vmap(lambda k: uniform(k, s.shape))(jax.random.split(key, horizon - 2))  # (T-2, d)
+    draws = jax.vmap(lambda k: uniform(k, s.shape))(threefry.split(key, horizon - 2))  # (T-2, d)
     _, (body, logps, feasible) = jax.lax.scan(step, (cache, mean, std, s, s), (steps, draws))
     traj = norm.decode(jnp.concatenate([s[None], body, g[None]]))
     sat = _satisfaction(traj, cons)._replace(feasible=feasible.all())  # (ee-space check only)
@@ -298,7 +299,7 @@ def _generate_program(model, start, goal, cons, key, demo, temperature, joint_ra
         cons = dataclasses.replace(cons, known=kinds)
     if joint_range is not None:
         cons = _within(cons, *joint_range)
-    k_z, k_steps = jax.random.split(key)
+    k_z, k_steps = threefry.split(key, 2)
     z = latent(model, start, goal, k_z, demo, horizon, use_demo)
     run = beam_generate if search == "beam" else cbs_generate
     return run(model, start, goal, cons, k_steps, z, temperature, kinematics, horizon, beams, weights)

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
-from guided_jax.decode import cpu_kernel
+from guided_jax.decode import cpu_kernel, threefry
 from guided_jax.decode.beam import score_draws, step_draws
 from guided_jax.decode.cache import DecoderCache, capacity, decode_beams, init_cache, single_history
 from guided_jax.decode.constraints import Constraints, _is_concrete, as_constraints
@@ -94,7 +94,7 @@ def stream_init(
     if use_demo and jnp.shape(demo) != (horizon, d):
         raise ValueError(f"demo must have shape ({horizon}, {d}) (horizon, data_dim), got {jnp.shape(demo)}")
     demo = jnp.zeros((horizon, d)) if demo is None else jnp.asarray(demo, jnp.float32)
-    k_z, k_rest = jax.random.split(key)
+    k_z, k_rest = threefry.split(key, 2)
     z = latent(model, start, goal, k_z, demo, horizon, use_demo)
     return _init(model, start, goal, z, k_rest, jnp.float32(temperature), horizon, beam_size)
 
@@ -107,7 +107,7 @@ def _init(model, start, goal, z, key, temperature, horizon: int, beams: int) -> 
     # init_cache wrote goal and start; roll the start back to "pending" by resetting length
     cache = single_history(cache._replace(length=jnp.asarray(1), previous=g), input_major(decoder))
     kernel = cache.weights is not None
-    draws = jax.vmap(lambda k: step_draws(k, 1, beams, s.shape[0])[0])(jax.random.split(key, horizon - 2))
+    draws = jax.vmap(lambda k: step_draws(k, 1, beams, s.shape[0])[0])(threefry.split(key, horizon - 2))
     return StreamState(
         cache=cache._replace(weights=None), pending=s, previous=s, score=jnp.float32(0), step=jnp.asarray(1),
         draws=draws, goal=g, temperature=temperature, feasible=jnp.asarray(True), beams=beams, kernel=kernel,

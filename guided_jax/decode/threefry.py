@@ -59,3 +59,32 @@ def uniform(key: PRNGKeyArray, shape: tuple[int, ...], minval: float, maxval: fl
     floats = jax.lax.bitcast_convert_type(mantissa, jnp.float32) - 1.0
     low, high = jnp.float32(minval), jnp.float32(maxval)
     return jax.lax.max(low, floats * (high - low) + low)
+
+
+def split(key: PRNGKeyArray, num: int) -> PRNGKeyArray:
+    """``jax.random.split(key, num)`` (num,) typed keys, bit for bit, by the unrolled hash: the
+    partitionable stream hashes the counts 0 .. num - 1 under the key (JAX's rolled loop took
+    ~55 µs of a beam-25 ``generate`` for the 62 step keys on this CPU)."""
+    typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
+    wrapped = key if typed else jax.random.wrap_key_data(key)
+    if wrapped.shape != () or not _is_partitionable_threefry(wrapped) or num >= 2**32:
+        return jax.random.split(key, num)
+    k = jax.random.key_data(wrapped)
+    counts = jax.lax.iota(jnp.uint32, num)
+    hi, lo = threefry2x32(k[0], k[1], jnp.zeros_like(counts), counts)
+    data = jnp.stack([hi, lo], axis=-1)
+    return jax.random.wrap_key_data(data, impl=jax.random.key_impl(wrapped)) if typed else data
+
+
+_NORMAL_LOW = float(np.nextafter(np.float32(-1.0), np.float32(0.0)))
+
+
+def normal(key: PRNGKeyArray, shape: tuple[int, ...]) -> Float[Array, "..."]:
+    """``jax.random.normal(key, shape)`` in float32, bit for bit: sqrt(2) erfinv(u) of the
+    uniforms in (-1, 1) that :func:`uniform` draws (JAX's rolled hash loop took ~60 µs of a
+    ``generate`` for the latent's draws on this CPU)."""
+    if not jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.wrap_key_data(key)
+    if key.shape != () or not _is_partitionable_threefry(key):
+        return jax.random.normal(key, shape)
+    return np.float32(math.sqrt(2)) * jax.lax.erf_inv(uniform(key, shape, _NORMAL_LOW, 1.0))

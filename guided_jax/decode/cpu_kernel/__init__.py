@@ -55,6 +55,11 @@ def _threads_from_environment() -> int:
 
 
 THREADS = _threads_from_environment()
+# The pool threads that helped with one step spin for the next for up to GUIDED_JAX_KERNEL_LINGER_US
+# microseconds (default 200, read once per process; 0: they return to the pool at once), so that
+# the next step does not wait for a thread to wake: beam-25 ``generate`` at width 64 ~1-3 ms faster
+# per call on this 2-core CPU (benchmarks/RESULTS.md, session 24). Lingering threads keep their
+# core busy for that long after a search's last step.
 # Whether the compiled step's dense products run on AMX tiles (``amx_dense.h``: x86 CPUs with AMX,
 # Linux >= 5.16; results within ~1e-5 relative of float32's, 2x faster): None, where the kernel
 # reports them usable (``tiles_available``); False, never. Read when the weights are packed
