@@ -284,6 +284,15 @@ def _decoder_attributes(decoder) -> dict:
     )  # fmt: skip
 
 
+def _step_attributes(decoder, context_keys) -> dict:
+    """The attributes of a decoder step's call (beam_step and beam_prefix): the dims, the latents'
+    count (``context_keys`` (..., K)), the norms' eps and the std floor."""
+    return dict(
+        **_decoder_attributes(decoder), latents=np.int64(context_keys.shape[-1]),
+        eps=np.float32(decoder.layers[0].self_attention.norm.eps), std_floor=np.float32(decoder.head.floor),
+    )  # fmt: skip
+
+
 def beam_step(decoder, weights, token, previous, parent, ancestors, goal, position, time, context_out,
               context_keys, context_values, kv):  # fmt: skip
     """One decoder step of every beam (shapes in ``beam_step.cc``'s header; ``context_values``
@@ -293,7 +302,6 @@ def beam_step(decoder, weights, token, previous, parent, ancestors, goal, positi
     ``kv`` is used again)."""
     if not available():
         raise RuntimeError("the CPU beam-step kernel is unavailable (see the warning)")
-    layer = decoder.layers[0]
     (B, d), S = token.shape, ancestors.shape[-1]
     results = (
         jax.ShapeDtypeStruct((B, d), jnp.float32),
@@ -301,11 +309,7 @@ def beam_step(decoder, weights, token, previous, parent, ancestors, goal, positi
         jax.ShapeDtypeStruct((B, S), jnp.int32),
         jax.ShapeDtypeStruct(kv.shape, jnp.float32),
     )
-    attributes = dict(
-        **_decoder_attributes(decoder), latents=np.int64(context_keys.shape[-1]),
-        eps=np.float32(layer.self_attention.norm.eps), std_floor=np.float32(decoder.head.floor),
-        threads=np.int64(THREADS),
-    )  # fmt: skip
+    attributes = dict(**_step_attributes(decoder, context_keys), threads=np.int64(THREADS))
     step = jnp.stack([position, time]).astype(jnp.int32)
     return _beam_step_call(results, attributes)(
         weights, token, previous, parent.astype(jnp.int32), ancestors.astype(jnp.int32), goal, step, context_out,
@@ -322,21 +326,16 @@ def beam_prefix(decoder, weights, goal, start, time, context_out, context_keys, 
     by the steps before they are read)."""
     if not available():
         raise RuntimeError("the CPU beam-step kernel is unavailable (see the warning)")
-    layer = decoder.layers[0]
     d, L, D = goal.shape[-1], len(decoder.layers), decoder.embed.positions.shape[-1]
     results = (
         jax.ShapeDtypeStruct((d,), jnp.float32),
         jax.ShapeDtypeStruct((d,), jnp.float32),
         jax.ShapeDtypeStruct((capacity, L, 2, beams, D), jnp.float32),
     )
-    attributes = dict(
-        **_decoder_attributes(decoder), latents=np.int64(context_keys.shape[-1]),
-        eps=np.float32(layer.self_attention.norm.eps), std_floor=np.float32(decoder.head.floor),
-    )  # fmt: skip
     call = jax.ffi.ffi_call(PREFIX_TARGET, results, vmap_method="expand_dims")
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     return call(f32(weights), f32(goal), f32(start), jnp.asarray(time, jnp.int32), f32(context_out),
-                f32(context_keys), f32(context_values), **attributes)  # fmt: skip
+                f32(context_keys), f32(context_values), **_step_attributes(decoder, context_keys))  # fmt: skip
 
 
 def _beam_step_call(results, attributes):
