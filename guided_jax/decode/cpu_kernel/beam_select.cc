@@ -1,8 +1,8 @@
 // One beam-search step's candidates, scores and selection as one XLA FFI call on CPU
 // (GuidedJaxBeamSelect): what guided_jax/decode/beam.py's `score_predictive`, `top_k` and the
 // gathers of the chosen candidates compute for an end-effector model, in one pass instead of
-// ~15 small XLA ops (the normal quantile, the swept-step sphere penalty and the top-k were
-// already calls; the ops between them cost as much).
+// three calls (the normal quantile, the swept-step sphere penalty, the top-k) and ~12 small XLA
+// ops between them (benchmarks/RESULTS.md, session 24).
 //   samples (B, R, d) f32   quantile = 1: the candidates' uniform draws u; quantile = 0: the
 //                           candidates themselves (drawn by XLA: bounded predictives)
 //   gmean, gstd (B, d) f32  each beam's guided predictive (std 0: a via point, the mean itself)
@@ -40,15 +40,17 @@ struct Select {
 };
 
 struct Scratch {
-  std::vector<float> q, cand, ends, total, logp, penalty;  // q (N, d); cand (d, N); ends: last (3, B), cand, after (3, N)
+  // q: the quantiles (N, d); cand: the candidates (d, N); ends: end-effector points, last (3, B),
+  // cand and after (3, N) each
+  std::vector<float> q, cand, ends, total, logp, penalty;
   std::vector<uint64_t> best;
 };
 
 void beam_select(const Select& c, const float* samples, const float* gmean, const float* gstd, const bool* wide,
-                 const float* mean, const float* std_, const float* log_std, const float* last, const float* score, const float* scale,
-                 const float* offset, const float* goal, int64_t j, const float* center, const float* radius,
-                 const float* weight, const float* active, float* top, int32_t* index, float* x_out, float* logp_out,
-                 Scratch& s) {
+                 const float* mean, const float* std_, const float* log_std, const float* last, const float* score,
+                 const float* scale, const float* offset, const float* goal, int64_t j, const float* center,
+                 const float* radius, const float* weight, const float* active, float* top, int32_t* index,
+                 float* x_out, float* logp_out, Scratch& s) {
   const int64_t d = c.d, B = c.B, R = c.R, N = B * R;
   s.q.resize(d * N), s.cand.resize(d * N), s.total.resize(N), s.logp.resize(N), s.best.resize(c.k);
   float* cand = s.cand.data();  // dimension-major from here on: the loops below run along candidates
@@ -121,8 +123,9 @@ void beam_select(const Select& c, const float* samples, const float* gmean, cons
 }
 
 ffi::Error BeamSelectImpl(ffi::AnyBuffer samples, ffi::AnyBuffer gmean, ffi::AnyBuffer gstd, ffi::AnyBuffer wide,
-                          ffi::AnyBuffer mean, ffi::AnyBuffer std_, ffi::AnyBuffer log_std, ffi::AnyBuffer last, ffi::AnyBuffer score,
-                          ffi::AnyBuffer scale, ffi::AnyBuffer offset, ffi::AnyBuffer goal, ffi::AnyBuffer step,
+                          ffi::AnyBuffer mean, ffi::AnyBuffer std_, ffi::AnyBuffer log_std, ffi::AnyBuffer last,
+                          ffi::AnyBuffer score, ffi::AnyBuffer scale, ffi::AnyBuffer offset, ffi::AnyBuffer goal,
+                          ffi::AnyBuffer step,
                           ffi::AnyBuffer center, ffi::AnyBuffer radius, ffi::AnyBuffer weight, ffi::AnyBuffer active,
                           ffi::Result<ffi::AnyBuffer> top, ffi::Result<ffi::AnyBuffer> index,
                           ffi::Result<ffi::AnyBuffer> x, ffi::Result<ffi::AnyBuffer> logp, int64_t quantile,
