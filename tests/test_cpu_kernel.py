@@ -301,6 +301,35 @@ def test_beams_split_over_threads_equal_one_thread(monkeypatch):
         np.testing.assert_array_equal(one, three)
 
 
+def test_searches_from_two_threads_share_lingering_helpers_safely(monkeypatch):
+    """Two beam searches run at once from two Python threads, their steps split over 2 threads
+    each with helpers that linger between steps (and may take the other search's steps), give
+    the trajectories each gives alone."""
+    import threading
+
+    monkeypatch.setattr(cpu_kernel, "THREADS", 2)
+    jax.clear_caches()
+    model, start, goal, items = _problem()
+    cons = gj.Constraints.combine(3, items)
+    run = jax.jit(lambda k, g: gj.generate(model, start, g, cons, key=k, beam_size=25, horizon=16).trajectory)
+    problems = [(jax.random.key(i), goal + 0.02 * i) for i in range(6)]
+    alone = [np.asarray(run(*p)) for p in problems]
+    together: dict[int, np.ndarray] = {}
+
+    def worker(indices):
+        for i in indices:
+            together[i] = np.asarray(run(*problems[i]))
+
+    threads = [threading.Thread(target=worker, args=(range(k, 6, 2),)) for k in (0, 1)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for i, expected in enumerate(alone):
+        np.testing.assert_array_equal(together[i], expected)
+    jax.clear_caches()
+
+
 def test_kernel_updates_an_unbatched_cache_under_vmap(monkeypatch):
     """The kernel writes the new keys/values into the cache's own buffer, so under vmap an
     unbatched cache is given one per problem (nested vmaps too): each equals its own call."""
