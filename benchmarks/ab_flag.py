@@ -17,6 +17,10 @@ percentile. Problem: ``decode_problem`` (compact config, ``--width``, 3 spheres,
 the model, start and constraints are the compiled program's arguments, as ``generate`` passes
 them (``--constants``: compiled in, which lets XLA fold what depends on them alone: 1.9 ms of a
 ~10 ms beam-25 generate in session 20, so A/B figures of the two forms do not compare).
+``--as-generate``: the program ``generate()`` itself runs, its arguments prepared by generate's own
+checks on every call (so the constraint kinds are known and the weights packed once, as for a
+user; the outer jit of the default form sees traced constraints and packs the weights in the
+program; session 24's A/Bs).
 ``--baseline-kernel DIR`` builds the CPU kernels from another checkout's sources (a git worktree
 of the baseline) and registers them as ``cpu_kernel.TARGET + "_baseline"`` (and the penalty's
 likewise): two builds of the C++ kernel, A/B in one process.
@@ -29,6 +33,7 @@ import ast
 import functools
 import importlib
 import time
+from typing import NamedTuple
 
 import jax
 import numpy as np
@@ -52,6 +57,8 @@ def main() -> None:
     parser.add_argument("--constants", action="store_true",
                         help="model, start and constraints as compiled-in constants (before session 20 the only "
                              "form; generate() passes them as arguments, and XLA then folds less)")  # fmt: skip
+    parser.add_argument("--as-generate", action="store_true",
+                        help="time the program generate() runs, with its own argument checks per call")  # fmt: skip
     parser.add_argument("--stream", action="store_true",
                         help="time StreamStepper ticks (--calls episodes of each), not generate")  # fmt: skip
     args = parser.parse_args()
@@ -67,6 +74,8 @@ def main() -> None:
     values = [ast.literal_eval(v) for v in args.values]
     if args.stream:
         return stream_ab(module, args, values, model, start, goal, cons)
+    if args.as_generate:
+        return generate_ab(module, args, values, model, start, goal, cons, key)
 
     def one(model, start, cons, key, goal):  # as generate() runs: all of them arguments of the program
         return generate(model, start, goal, cons, key=key, beam_size=args.beams).trajectory
@@ -79,13 +88,43 @@ def main() -> None:
         setattr(module, args.flag, value)
         jax.clear_caches()  # trace again: the inner jitted functions read the switch when traced
         programs[value] = jax.jit(one).lower(*inputs).compile()
-    a, b = (np.asarray(programs[v](*inputs)) for v in values)
+    _report(args, values, lambda value: _Trajectory(programs[value](*inputs)))
+
+
+def generate_ab(module, args, values, model, start, goal, cons, key) -> None:
+    """``--as-generate``: generate's own program (``generate._generate_program``) compiled with the
+    switch at each value, each call preparing its arguments as ``generate`` does."""
+    gen = importlib.import_module("guided_jax.decode.generate")
+
+    def prepared():
+        return gen._arguments(model, start, goal, cons, key, None, args.beams, "beam", 1.0, 64, True)
+
+    programs = {}
+    for value in values:
+        setattr(module, args.flag, value)
+        jax.clear_caches()  # trace again: the inner jitted functions read the switch when traced
+        positional, static = prepared()
+        weights = gen._packed_weights(model)  # packed under this value (it may change the packing)
+        program = jax.jit(gen._generate_program, static_argnames=gen.STATIC)
+        programs[value] = (program.lower(model, *positional, weights, **static).compile(), weights)
+
+    def run(value):
+        program, weights = programs[value]
+        return program(model, *prepared()[0], weights)
+
+    _report(args, values, run)
+
+
+def _report(args, values, run) -> None:
+    """The largest trajectory difference of ``run(value)`` between the values, then each one's
+    median, minimum and p10 over ``--calls`` alternating calls."""
+    a, b = (np.asarray(run(v).trajectory) for v in values)
     print(f"largest |A - B| over the trajectory: {np.abs(a - b).max():.3g}")
     times = {value: [] for value in values}
     for i in range(args.calls):
         for value in values if i % 2 else values[::-1]:
             started = time.perf_counter()
-            jax.block_until_ready(programs[value](*inputs))
+            jax.block_until_ready(run(value))
             times[value].append(1e3 * (time.perf_counter() - started))
     for value in values:
         t = np.array(times[value])
@@ -116,6 +155,12 @@ def register_baseline_kernel(checkout: str) -> None:
     for target, symbol in symbols.items():
         jax.ffi.register_ffi_target(target + "_baseline", jax.ffi.pycapsule(getattr(library, symbol)), platform="cpu")
     print(f"baseline kernels: {', '.join(p.name for p in theirs)} from {there}")
+
+
+class _Trajectory(NamedTuple):
+    """A bare trajectory as ``_report`` reads a result (a pytree: waited on like one)."""
+
+    trajectory: jax.Array
 
 
 class _Compiled:
