@@ -228,11 +228,16 @@ def score_predictive(u, predictive: BeamPredictive, mean, std, x_t, score, j, co
     return cand, ok, cand_logp, score[:, None] + cand_logp - penalty  # leading axis rounded differently under vmap
 
 
+def _known_unbounded(cons) -> bool:
+    """Whether the program knows there are no bounds: every interval open, a draw ndtri(u) alone."""
+    return known_kind(cons, "bounds") is False
+
+
 def _candidates(u, predictive: BeamPredictive, cons, j):
     """The candidates (d, B, R) drawn at dimension-major uniforms ``u`` (d, B, R) from the
     step's :func:`beam_predictive` (the widened std where ``predictive.wide``)."""
     guided, wide = predictive.guided._replace(feasible=None), predictive.wide
-    unbounded = known_kind(cons, "bounds") is False  # then every interval is open: ndtri alone
+    unbounded = _known_unbounded(cons)
     if predictive.intervals is None:
         g = jax.tree.map(lambda a: _dimension_major(a[:, None]), guided)  # (d, B, 1)
         widen = jnp.where(wide, EXPLORE_NEAR_OBSTACLES, 1.0)
@@ -267,7 +272,7 @@ def select_candidates(u, predictive: BeamPredictive, mean, std, x_t, score, j, c
     from guided_jax.decode import cpu_kernel
 
     guided = predictive.guided
-    quantile = known_kind(cons, "bounds") is False  # open intervals: the call draws by ndtri(u) itself
+    quantile = _known_unbounded(cons)  # the call draws by ndtri(u) itself
     samples = u if quantile else jnp.moveaxis(_candidates(_dimension_major(u), predictive, cons, j), 0, -1)
     return cpu_kernel.beam_select(
         samples, guided.mean, guided.std, predictive.wide, mean, std, x_t, score, norm, goal, j, cons.obstacles,

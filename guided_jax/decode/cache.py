@@ -269,16 +269,14 @@ def init_beams(decoder: Decoder, z, start, goal, horizon, capacity: int, beams: 
 
     weights = pack_decoder(decoder) if weights is None else weights
     context_keys, context_values, context_out = _context(decoder, z)
-    context_values = jnp.swapaxes(context_values, -1, -2)  # latent-major, as the compiled step reads them
     horizon = jnp.asarray(horizon)
-    mean, std, kv = beam_prefix(decoder, weights, goal, start, horizon - 1, context_out, context_keys, context_values,
-                                beams=beams, capacity=capacity)  # fmt: skip
-    cache = DecoderCache(
-        keys=(kv,), values=(), context_keys=context_keys, context_values=context_values, context_out=context_out,
-        length=jnp.asarray(2), previous=tile(start), goal=goal, horizon=horizon,
-        ancestors=jnp.zeros((beams, capacity), jnp.int32), weights=weights,
+    mean, std, kv = beam_prefix(decoder, weights, goal, start, horizon - 1, context_out, context_keys,
+                                jnp.swapaxes(context_values, -1, -2), beams=beams, capacity=capacity)  # fmt: skip
+    prefix = DecoderCache(
+        keys=(), values=(), context_keys=context_keys, context_values=context_values, context_out=context_out,
+        length=jnp.asarray(2), previous=start, goal=goal, horizon=horizon,
     )  # fmt: skip
-    return cache, tile(mean), tile(std)
+    return _kernel_layout(prefix, beams, decoder, weights, kv), tile(mean), tile(std)
 
 
 def decode_step(
@@ -317,15 +315,17 @@ def tile_beams(cache: DecoderCache, beams: int, decoder: Decoder | None = None, 
                           previous=tile(cache.previous))  # fmt: skip
 
 
-def _kernel_layout(cache: DecoderCache, beams: int, decoder: Decoder, weights=None) -> DecoderCache:
+def _kernel_layout(cache: DecoderCache, beams: int, decoder: Decoder, weights=None, kv=None) -> DecoderCache:
     """``beams`` copies of one cache in the compiled CPU step's layout: keys (S, L, 2, beams, D),
     values empty, previous (beams, d), ancestors (beams, S), the packed weights, and the values
-    onto z latent-major, context_values (L, H, K, dh) (transposed once here, not in every step)."""
+    onto z latent-major, context_values (L, H, K, dh) (transposed once here, not in every step).
+    ``kv``: the keys in that layout already (``init_beams``), else ``cache``'s own tiled."""
     from guided_jax.decode.cpu_kernel import pack_decoder
 
-    kv = jnp.stack([jnp.stack(pair) for pair in zip(cache.keys, cache.values, strict=True)])  # (L, 2, H, dh, S)
-    kv = jnp.moveaxis(kv.reshape(*kv.shape[:2], -1, kv.shape[-1]), -1, 0)  # (S, L, 2, D)
-    kv = jnp.broadcast_to(kv[:, :, :, None], (kv.shape[0], kv.shape[1], 2, beams, kv.shape[-1]))
+    if kv is None:
+        kv = jnp.stack([jnp.stack(pair) for pair in zip(cache.keys, cache.values, strict=True)])  # (L, 2, H, dh, S)
+        kv = jnp.moveaxis(kv.reshape(*kv.shape[:2], -1, kv.shape[-1]), -1, 0)  # (S, L, 2, D)
+        kv = jnp.broadcast_to(kv[:, :, :, None], (kv.shape[0], kv.shape[1], 2, beams, kv.shape[-1]))
     previous = jnp.broadcast_to(cache.previous, (beams, *cache.previous.shape))
     ancestors = jnp.zeros((beams, kv.shape[0]), jnp.int32)
     weights = pack_decoder(decoder) if weights is None else weights

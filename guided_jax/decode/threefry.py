@@ -44,15 +44,24 @@ def _is_partitionable_threefry(key) -> bool:
     return str(jax.random.key_impl(key)) == "threefry2x32" and bool(jax.config.jax_threefry_partitionable)
 
 
+def _unrolled_key_data(key):
+    """(typed key, its uint32 key data (2,)) of one key (typed, or legacy key data), the data None
+    where the unrolled hash does not compute jax.random's stream (other implementations, the
+    non-partitionable threefry stream, a batch of keys): the caller then calls jax.random."""
+    if not jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.wrap_key_data(key)
+    if key.shape != () or not _is_partitionable_threefry(key):
+        return key, None
+    return key, jax.random.key_data(key)
+
+
 def uniform(key: PRNGKeyArray, shape: tuple[int, ...], minval: float, maxval: float) -> Float[Array, "..."]:
     """``jax.random.uniform(key, shape, minval=minval, maxval=maxval)`` in float32 for one key
     (a typed key or legacy uint32 key data, under the default implementation)."""
-    if not jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
-        key = jax.random.wrap_key_data(key)
+    key, k = _unrolled_key_data(key)
     size = math.prod(shape)
-    if key.shape != () or not _is_partitionable_threefry(key) or size >= 2**32:
+    if k is None or size >= 2**32:
         return jax.random.uniform(key, shape, minval=minval, maxval=maxval)
-    k = jax.random.key_data(key)
     counts = jax.lax.iota(jnp.uint32, size).reshape(shape)  # the low words; sizes < 2^32 have zero high words
     hi, lo = threefry2x32(k[0], k[1], jnp.zeros_like(counts), counts)
     mantissa = ((hi ^ lo) >> np.uint32(9)) | np.array(1.0, np.float32).view(np.uint32)  # [1, 2)
@@ -66,10 +75,9 @@ def split(key: PRNGKeyArray, num: int) -> PRNGKeyArray:
     partitionable stream hashes the counts 0 .. num - 1 under the key (JAX's rolled loop took
     ~55 µs of a beam-25 ``generate`` for the 62 step keys on this CPU)."""
     typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
-    wrapped = key if typed else jax.random.wrap_key_data(key)
-    if wrapped.shape != () or not _is_partitionable_threefry(wrapped) or num >= 2**32:
+    wrapped, k = _unrolled_key_data(key)
+    if k is None or num >= 2**32:
         return jax.random.split(key, num)
-    k = jax.random.key_data(wrapped)
     counts = jax.lax.iota(jnp.uint32, num)
     hi, lo = threefry2x32(k[0], k[1], jnp.zeros_like(counts), counts)
     data = jnp.stack([hi, lo], axis=-1)
@@ -83,8 +91,7 @@ def normal(key: PRNGKeyArray, shape: tuple[int, ...]) -> Float[Array, "..."]:
     """``jax.random.normal(key, shape)`` in float32, bit for bit: sqrt(2) erfinv(u) of the
     uniforms in (-1, 1) that :func:`uniform` draws (JAX's rolled hash loop took ~60 µs of a
     ``generate`` for the latent's draws on this CPU)."""
-    if not jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
-        key = jax.random.wrap_key_data(key)
-    if key.shape != () or not _is_partitionable_threefry(key):
+    key, k = _unrolled_key_data(key)
+    if k is None:
         return jax.random.normal(key, shape)
     return np.float32(math.sqrt(2)) * jax.lax.erf_inv(uniform(key, shape, _NORMAL_LOW, 1.0))

@@ -367,11 +367,16 @@ def swept_penalty(last, cand, after, spheres, grow: float) -> jax.Array:
     if not available():
         raise RuntimeError("the CPU beam-step kernel is unavailable (see the warning)")
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
-    radius = f32(spheres.radius)
-    weight, active = jnp.broadcast_to(f32(spheres.weight), radius.shape), f32(spheres.active)
     result = jax.ShapeDtypeStruct(cand.shape[1:], jnp.float32)
     call = jax.ffi.ffi_call(PENALTY_TARGET, result, vmap_method="expand_dims")
-    return call(f32(last), f32(cand), f32(after), f32(spheres.center), radius, weight, active, grow=np.float32(grow))
+    return call(f32(last), f32(cand), f32(after), *_sphere_arrays(spheres), grow=np.float32(grow))
+
+
+def _sphere_arrays(spheres) -> tuple:
+    """The spheres as the calls read them: center (O, 3), radius, weight and active (O,), float32."""
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    radius = f32(spheres.radius)
+    return f32(spheres.center), radius, jnp.broadcast_to(f32(spheres.weight), radius.shape), f32(spheres.active)
 
 
 def beam_select(samples, guided_mean, guided_std, wide, mean, std, last, score, norm, goal, j, spheres, *,
@@ -387,8 +392,6 @@ def beam_select(samples, guided_mean, guided_std, wide, mean, std, last, score, 
         raise RuntimeError("the CPU beam-step kernel is unavailable (see the warning)")
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     d = samples.shape[-1]
-    radius = f32(spheres.radius)
-    weight, active = jnp.broadcast_to(f32(spheres.weight), radius.shape), f32(spheres.active)
     results = (jax.ShapeDtypeStruct((k,), jnp.float32), jax.ShapeDtypeStruct((k,), jnp.int32),
                jax.ShapeDtypeStruct((k, d), jnp.float32), jax.ShapeDtypeStruct((k,), jnp.float32))  # fmt: skip
     call = jax.ffi.ffi_call(SELECT_TARGET, results, vmap_method="expand_dims")
@@ -396,7 +399,7 @@ def beam_select(samples, guided_mean, guided_std, wide, mean, std, last, score, 
     return call(
         f32(samples), f32(guided_mean), f32(guided_std), jnp.asarray(wide, bool), f32(mean), f32(std),
         jnp.log(f32(std)), f32(last), f32(score), scale, offset, f32(goal), jnp.asarray(j, jnp.int32),
-        f32(spheres.center), radius, weight, active, quantile=np.int64(quantile), horizon=np.int64(horizon),
+        *_sphere_arrays(spheres), quantile=np.int64(quantile), horizon=np.int64(horizon),
         lookahead=np.int64(lookahead), widen=np.float32(widen), grow=np.float32(grow),
     )  # fmt: skip
 
