@@ -50,6 +50,8 @@ class Recipe:
     rec_threshold: float = -6.0
     input_noise: float = 0.05
     nll_beta: float = 0.0
+    rollout_passes: int = 0  # parallel scheduled sampling (TrainConfig.rollout_passes)
+    rollout_mix: float = 1.0
     seed: int = 0  # the initial weights, batches and noise
     checkpoint_metric: str = "val_nll"  # what picks the shipped step (TrainConfig.checkpoint_metric)
     model_overrides: dict = dataclasses.field(default_factory=dict)  # ModelConfig fields over `config`

@@ -64,7 +64,7 @@ def _train(args: argparse.Namespace) -> int:
     data = Dataset.load(args.data)
     dim = 3 if args.space == "ee" else data.joints.shape[-1]
     options = ("batch_size", "learning_rate", "eval_every", "rec_threshold", "kl_threshold", "input_noise",
-               "nll_beta", "lr_schedule", "checkpoint_metric")  # fmt: skip
+               "nll_beta", "rollout_passes", "rollout_mix", "lr_schedule", "checkpoint_metric")  # fmt: skip
     overrides = {k: getattr(args, k) for k in options if getattr(args, k) is not None}
     config = TrainConfig(steps=args.steps, seed=args.seed, **overrides)
     model = train(
@@ -137,6 +137,10 @@ def build_parser() -> argparse.ArgumentParser:
     trainer.add_argument("--input-noise", type=float, default=None, help="std of decoder-input noise (normalised)")
     trainer.add_argument("--nll-beta", type=float, default=None,
                          help="beta-NLL weighting of the reconstruction gradient, in [0, 1] (0: the NLL)")  # fmt: skip
+    trainer.add_argument("--rollout-passes", type=int, default=None,
+                         help="scheduled sampling: gradient-free passes feeding the decoder its own means (0: off)")  # fmt: skip
+    trainer.add_argument("--rollout-mix", type=float, default=None,
+                         help="per-step probability of a predicted input in those passes, in [0, 1]")  # fmt: skip
     trainer.add_argument("--checkpoint-metric", choices=CHECKPOINT_METRICS, default=None,
                          help="what picks best.gjm: val_nll (default) or recon_err_mean (val. error)")  # fmt: skip
     trainer.add_argument("--train-size", type=_positive_int, default=20_000)

@@ -122,6 +122,40 @@ def test_input_noise_perturbs_only_the_decoder_inputs(trajectories):
     np.testing.assert_array_equal(same_inputs, model.cvae.teacher_forced(x, z)[0])
 
 
+def test_rollout_passes_feed_the_decoder_its_own_means_without_their_gradient(trajectories):
+    model = gj.model.init_model(tiny_config(3), space="ee", robot="panda", key=jax.random.key(2))
+    cvae, key = model.cvae, jax.random.key(3)
+    x = model.normalizer.encode(jnp.asarray(trajectories.ee[0]))
+    assert elbo_terms(cvae, x, key=key, rollout_passes=0) == elbo_terms(cvae, x, key=key)
+    assert elbo_terms(cvae, x, key=key, rollout_passes=2, rollout_mix=0.0) == elbo_terms(cvae, x, key=key)
+
+    def by_hand(c, passes):  # the same latent sample; each pass's means, held constant, as the next inputs
+        mean_q, std_q = c.posterior(x)
+        z = mean_q + std_q * jax.random.normal(jax.random.split(key)[0], mean_q.shape)
+        inputs = x
+        for _ in range(passes):
+            inputs = x.at[1:-1].set(jax.lax.stop_gradient(c.teacher_forced(x, z, inputs=inputs)[0]))
+        mean, std = c.teacher_forced(x, z, inputs=inputs)
+        return gaussian_nll(x[1:-1], mean, std).mean()
+
+    for passes in (1, 2):
+        rec = elbo_terms(cvae, x, key=key, rollout_passes=passes)[0]
+        np.testing.assert_allclose(rec, by_hand(cvae, passes), rtol=1e-6)
+        assert abs(float(rec) - float(by_hand(cvae, passes - 1))) > 1e-3  # each pass changes the inputs
+    grad = jax.grad(lambda c: elbo_terms(c, x, key=key, rollout_passes=1)[0])(cvae)
+    grad_by_hand = jax.grad(lambda c: by_hand(c, 1))(cvae)
+    for a, b in zip(jax.tree.leaves(grad), jax.tree.leaves(grad_by_hand)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    # half the steps predicted: between the data (mix 0) and all predicted (mix 1)
+    mixed = [float(elbo_terms(cvae, x, key=jax.random.fold_in(key, i), rollout_passes=1, rollout_mix=0.5)[0])
+             for i in range(4)]  # fmt: skip
+    assert len(set(mixed)) == 4
+    with pytest.raises(ValueError, match="rollout_mix must be in"):
+        TrainConfig(rollout_mix=1.5)
+    with pytest.raises(ValueError, match="rollout_passes must be >= 0"):
+        TrainConfig(rollout_passes=-1)
+
+
 def test_greedy_decoding_reproduces_teacher_forcing_on_its_own_output(trajectories):
     model = gj.model.init_model(tiny_config(3), space="ee", robot="panda", key=jax.random.key(1))
     x = jnp.asarray(trajectories.ee[0])
@@ -291,8 +325,9 @@ def test_cli_train(tmp_path, trajectories):
     out = tmp_path / "run"
     args = ["train", "--data", str(data), "--space", "ee", "--config", "tiny", "--out", str(out), "--steps", "6",
             "--batch-size", "4", "--eval-every", "3", "--train-size", "16", "--val-size", "4", "--test-size", "4",
-            "--nll-beta", "0.5", "--quiet"]  # fmt: skip
+            "--nll-beta", "0.5", "--rollout-passes", "1", "--quiet"]  # fmt: skip
     assert main(args) == 0
-    assert read_header(out / "best.gjm")["extra"]["train_config"]["nll_beta"] == 0.5
+    train_config = read_header(out / "best.gjm")["extra"]["train_config"]
+    assert train_config["nll_beta"] == 0.5 and train_config["rollout_passes"] == 1
     model = load_model(out / "best.gjm")
     assert model.space == "ee" and model.robot == "panda"

@@ -67,6 +67,10 @@ class TrainConfig:
     # beta of the beta-NLL: the reconstruction gradient weighted by std**(2 beta) (losses.beta_weighted);
     # 0 is the paper's Gaussian NLL
     nll_beta: float = 0.0
+    # parallel scheduled sampling (losses.elbo_terms): gradient-free teacher-forced passes whose
+    # predicted means replace the decoder's inputs, each step with probability rollout_mix; 0: off
+    rollout_passes: int = 0
+    rollout_mix: float = 1.0
     eval_every: int = 500
     eval_size: int = 256  # validation trajectories decoded autoregressively for the error
     # what picks best.gjm, lowest wins: "val_nll" (rec + KL, nats per trajectory) or
@@ -91,6 +95,10 @@ class TrainConfig:
             raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
         if not 0 <= self.nll_beta <= 1:
             raise ValueError(f"nll_beta must be in [0, 1], got {self.nll_beta}")
+        if self.rollout_passes < 0:
+            raise ValueError(f"rollout_passes must be >= 0, got {self.rollout_passes}")
+        if not 0 <= self.rollout_mix <= 1:
+            raise ValueError(f"rollout_mix must be in [0, 1], got {self.rollout_mix}")
         if not 0 <= self.lr_final_fraction <= 1:
             raise ValueError(f"lr_final_fraction must be in [0, 1], got {self.lr_final_fraction}")
         if self.checkpoint_metric not in CHECKPOINT_METRICS:
@@ -177,7 +185,10 @@ def make_train_step(cfg: TrainConfig, train_x: jax.Array, model: TrajectoryModel
     def loss_fn(cvae, lam, x, key):
         keys = jax.random.split(key, x.shape[0])
         rec, kl = jax.vmap(
-            lambda xi, ki: elbo_terms(cvae, xi, key=ki, input_noise=cfg.input_noise, nll_beta=cfg.nll_beta)
+            lambda xi, ki: elbo_terms(
+                cvae, xi, key=ki, input_noise=cfg.input_noise, nll_beta=cfg.nll_beta,
+                rollout_passes=cfg.rollout_passes, rollout_mix=cfg.rollout_mix,
+            )  # fmt: skip
         )(x, keys)
         rec, kl = rec.mean(), kl.mean()
         c = cvae.config

@@ -41,7 +41,14 @@ def beta_weighted(nll: Float[Array, "..."], std: Float[Array, "..."], beta: floa
 
 
 def elbo_terms(
-    cvae: CVAE, x: Float[Array, "T d"], *, key: PRNGKeyArray, input_noise: float = 0.0, nll_beta: float = 0.0
+    cvae: CVAE,
+    x: Float[Array, "T d"],
+    *,
+    key: PRNGKeyArray,
+    input_noise: float = 0.0,
+    nll_beta: float = 0.0,
+    rollout_passes: int = 0,
+    rollout_mix: float = 1.0,
 ) -> tuple[Array, Array]:
     """Reconstruction NLL of ``x_2..x_T-1`` and KL(q || p) for one normalised trajectory.
 
@@ -51,15 +58,26 @@ def elbo_terms(
     (not its targets, the endpoints or the encoders), so it learns to steer back onto the data
     after its own errors, as it must when decoding autoregressively. ``nll_beta`` reweights the
     reconstruction term's gradient (:func:`beta_weighted`), not its value.
+
+    ``rollout_passes`` > 0: parallel scheduled sampling (Duckworth et al., 2019). Before the
+    scored pass, that many teacher-forced passes (no gradient) each replace the decoder's inputs
+    ``x_2..x_T-1`` by their predicted means, at each time step with probability ``rollout_mix``
+    (else the data), so the scored pass sees a prefix made of the decoder's own predictions, as
+    it does when decoding, while its targets stay the data. The same latent sample serves every
+    pass; ``input_noise`` is added on top of the last inputs.
     """
     k_z, k_noise = jax.random.split(key)
     mean_q, std_q = cvae.posterior(x)
     mean_p, std_p = cvae.prior(x[0], x[-1], x.shape[0])
     z = mean_q + std_q * jax.random.normal(k_z, mean_q.shape)
     inputs = x
+    for k_pass in jax.random.split(jax.random.fold_in(key, 2), rollout_passes):
+        predicted = jax.lax.stop_gradient(cvae.teacher_forced(x, z, inputs=inputs)[0])
+        use = jax.random.bernoulli(k_pass, rollout_mix, (predicted.shape[0], 1))
+        inputs = x.at[1:-1].set(jnp.where(use, predicted, x[1:-1]))
     if input_noise:
         noise = input_noise * jax.random.normal(k_noise, x.shape)
-        inputs = x + noise.at[0].set(0.0).at[-1].set(0.0)
+        inputs = inputs + noise.at[0].set(0.0).at[-1].set(0.0)
     mean_x, std_x = cvae.teacher_forced(x, z, inputs=inputs)
     rec = beta_weighted(gaussian_nll(x[1:-1], mean_x, std_x), std_x, nll_beta)
     kl = kl_diag_gaussians(mean_q, std_q, mean_p, std_p).mean()
