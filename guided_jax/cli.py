@@ -138,7 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
     trainer.add_argument("--nll-beta", type=float, default=None,
                          help="beta-NLL weighting of the reconstruction gradient, in [0, 1] (0: the NLL)")  # fmt: skip
     trainer.add_argument("--rollout-passes", type=int, default=None,
-                         help="scheduled sampling: gradient-free passes feeding the decoder its own means (0: off)")  # fmt: skip
+                         help="scheduled sampling: passes feeding the decoder its own means (0: off)")  # fmt: skip
     trainer.add_argument("--rollout-mix", type=float, default=None,
                          help="per-step probability of a predicted input in those passes, in [0, 1]")  # fmt: skip
     trainer.add_argument("--checkpoint-metric", choices=CHECKPOINT_METRICS, default=None,

@@ -15,6 +15,7 @@ that took the paper config's step from 30.8 to 10.6 ms (benchmarks/RESULTS.md, s
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -184,12 +185,11 @@ def make_train_step(cfg: TrainConfig, train_x: jax.Array, model: TrajectoryModel
 
     def loss_fn(cvae, lam, x, key):
         keys = jax.random.split(key, x.shape[0])
-        rec, kl = jax.vmap(
-            lambda xi, ki: elbo_terms(
-                cvae, xi, key=ki, input_noise=cfg.input_noise, nll_beta=cfg.nll_beta,
-                rollout_passes=cfg.rollout_passes, rollout_mix=cfg.rollout_mix,
-            )  # fmt: skip
-        )(x, keys)
+        terms = functools.partial(
+            elbo_terms, input_noise=cfg.input_noise, nll_beta=cfg.nll_beta,
+            rollout_passes=cfg.rollout_passes, rollout_mix=cfg.rollout_mix,
+        )  # fmt: skip
+        rec, kl = jax.vmap(lambda xi, ki: terms(cvae, xi, key=ki))(x, keys)
         rec, kl = rec.mean(), kl.mean()
         c = cvae.config
         n_rec, n_kl = (x.shape[1] - 2) * c.data_dim, c.num_latents * c.latent_dim
