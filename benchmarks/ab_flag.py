@@ -9,6 +9,8 @@ interleaved in one process.
     git worktree add /tmp/base HEAD && python benchmarks/ab_flag.py guided_jax.decode.cpu_kernel TARGET \
         --baseline-kernel /tmp/base --values "'guided_jax_beam_step_baseline'" "'guided_jax_beam_step'"
 
+The CPU time printed beside (``time.process_time``, all the process's threads, spin included)
+excludes the time the hypervisor gave the VM's cores to others (steal: at times half of it here).
 This VM's speed drifts by up to 40 % between processes run minutes apart (benchmarks/RESULTS.md),
 so a change worth a few per cent is invisible when its A and B run in separate processes. Here
 both programs are compiled first (the switch is read when a program is traced), then called
@@ -124,15 +126,17 @@ def _report(args, values, run) -> None:
     median, minimum and p10 over ``--calls`` alternating calls."""
     a, b = (np.asarray(run(v).trajectory) for v in values)
     print(f"largest |A - B| over the trajectory: {np.abs(a - b).max():.3g}")
-    times = {value: [] for value in values}
+    times, cpu = {value: [] for value in values}, {value: [] for value in values}
     for i in range(args.calls):
         for value in values if i % 2 else values[::-1]:
-            started = time.perf_counter()
+            started, started_cpu = time.perf_counter(), time.process_time()
             jax.block_until_ready(run(value))
             times[value].append(1e3 * (time.perf_counter() - started))
+            cpu[value].append(1e3 * (time.process_time() - started_cpu))
     for value in values:
         t = np.array(times[value])
-        print(f"{args.flag}={value}: median {np.median(t):.2f} ms, min {t.min():.2f}, p10 {np.quantile(t, 0.1):.2f} "
+        print(f"{args.flag}={value}: median {np.median(t):.2f} ms, min {t.min():.2f}, p10 {np.quantile(t, 0.1):.2f}; "
+              f"CPU time of the process's threads {np.median(cpu[value]):.2f} ms median "
               f"({jax.devices()[0]}, width {args.width}, beam {args.beams})")  # fmt: skip
 
 

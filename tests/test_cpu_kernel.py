@@ -201,14 +201,16 @@ def _problem():
     return model, start, goal, items
 
 
-@pytest.mark.parametrize("search", ["beam", "cbs"])
-def test_kernel_generates_the_xla_trajectories(search, monkeypatch):
+@pytest.mark.parametrize(("search", "via"), [("beam", None), ("beam", "gaussian"), ("cbs", "bridge")])
+def test_kernel_generates_the_xla_trajectories(search, via, monkeypatch):
     """``generate`` with beams through the kernel (its prefix, the obstacle penalty, top-k, normal
     quantile and the whole selection through their calls) equals the XLA beam search (float32
-    rounding)."""
+    rounding), with spheres and velocity bounds, and a via point of either method."""
     model, start, goal, items = _problem()
-    if search == "cbs":
-        items.append(gj.ViaPoint(8, 0.5 * (start + goal), 0.01))
+    # a second sphere near the path this model takes without spheres
+    items[0] = gj.SphereObstacles(jnp.array([[0.4, 0.05, 0.45], [0.26, -0.12, 0.32]]), jnp.array([0.05, 0.04]))
+    if via:
+        items.append(gj.ViaPoint(8, 0.5 * (start + goal), 0.01, method=via))
     cons = gj.Constraints.combine(3, items)
 
     def run():
