@@ -7,7 +7,9 @@
 #   bash benchmarks/gpu_recon.sh OUTDIR MINUTES STEPS [BETA] [WIDTH] [PASSES]
 # Then, on any machine: python benchmarks/recon_breakdown.py --model OUTDIR/panda-ee-beta<BETA>-w<WIDTH>[-r<PASSES>].gjm
 # --count 2048 (the shipped model: 2.99 cm). Simulates the dataset first if it is missing (MuJoCo C,
-# ~10 s); two runs may share a GPU once it exists. An existing run folder is resumed from its last checkpoint.
+# ~10 s); two runs may share a GPU once it exists. An existing run folder is resumed from its last checkpoint,
+# so a schedule longer than one device call runs as the same command twice (session 26: OUT 8 34000 0.5 128,
+# 23,000 steps in the first call, beside a second run).
 set -euo pipefail
 out=${1:?usage: gpu_recon.sh OUTDIR MINUTES STEPS [BETA] [WIDTH] [PASSES]}
 minutes=${2:?MINUTES}
@@ -19,6 +21,11 @@ name=beta$beta-w$width
 if [ "$passes" != 0 ]; then name=$name-r$passes; fi
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
+# two runs may share one GPU (each would preallocate 75 % of it: the second failed to, with errors), and a
+# resumed run in a later call on the same machine finds its programs compiled (169 -> 24 s to the
+# first 500 steps, session 26)
+export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.4}
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/runs_gpu/jax_cache}
 python3 experiments/pretrained.py data panda-ee --backend mujoco --quiet 2>&1 | tail -1
 python3 experiments/pretrained.py train panda-ee --suffix "$name" --set nll_beta="$beta" --set embed_dim="$width" \
   --set rollout_passes="$passes" \
