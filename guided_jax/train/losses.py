@@ -71,7 +71,8 @@ def elbo_terms(
     mean_p, std_p = cvae.prior(x[0], x[-1], x.shape[0])
     z = mean_q + std_q * jax.random.normal(k_z, mean_q.shape)
     inputs = x
-    for k_pass in jax.random.split(jax.random.fold_in(key, 2), rollout_passes):
+    pass_keys = jax.random.split(jax.random.fold_in(key, 2), rollout_passes) if rollout_passes else ()
+    for k_pass in pass_keys:  # without passes, no key is derived: the step traces as before
         predicted = jax.lax.stop_gradient(cvae.teacher_forced(x, z, inputs=inputs)[0])
         use = jax.random.bernoulli(k_pass, rollout_mix, (predicted.shape[0], 1))
         inputs = x.at[1:-1].set(jnp.where(use, predicted, x[1:-1]))
