@@ -9,8 +9,9 @@ interleaved in one process.
     git worktree add /tmp/base HEAD && python benchmarks/ab_flag.py guided_jax.decode.cpu_kernel TARGET \
         --baseline-kernel /tmp/base --values "'guided_jax_beam_step_baseline'" "'guided_jax_beam_step'"
 
-The CPU time printed beside (``time.process_time``, all the process's threads, spin included)
-excludes the time the hypervisor gave the VM's cores to others (steal: at times half of it here).
+The CPU time printed beside (``time.process_time``, all the process's threads, spin included) did
+not shed the hypervisor's steal here: with 44 % of the busy time stolen it was 71 ms against a
+median of 81 ms wall (session 26), so it is no cure for a slow phase.
 This VM's speed drifts by up to 40 % between processes run minutes apart (benchmarks/RESULTS.md),
 so a change worth a few per cent is invisible when its A and B run in separate processes. Here
 both programs are compiled first (the switch is read when a program is traced), then called
