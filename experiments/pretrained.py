@@ -5,10 +5,10 @@
     python experiments/pretrained.py card panda-ee           # evaluate the shipped weights, write the card
 
 ``train`` simulates the demonstrations it needs into ``--data-dir`` (24,576 episodes per robot,
-seed 0: MJX on a GPU, MuJoCo C on CPU; resumable), then trains into ``--runs/<name>``
-(resumable: rerun the same command). ``card`` evaluates ``guided_jax/pretrained/<name>.gjm`` on
-its test split and writes ``<name>.md`` and ``<name>.json`` beside it, so every figure in a
-model card comes from the shipped weights.
+or the recipe's ``episodes`` for its training robots, seed 0: MJX on a GPU, MuJoCo C on CPU;
+resumable), then trains into ``--runs/<name>`` (resumable: rerun the same command). ``card``
+evaluates ``guided_jax/pretrained/<name>.gjm`` on its test split and writes ``<name>.md`` and
+``<name>.json`` beside it, so every figure in a model card comes from the shipped weights.
 """
 
 from __future__ import annotations
@@ -46,6 +46,9 @@ class Recipe:
     learning_rate: float = 1e-3
     lr_schedule: str = "constant"
     batch_size: int | None = None  # None: the paper's 256 (ee) / 128 (joint)
+    # simulated per training robot (seed 0); beyond EPISODES the extra ones join the training split,
+    # whose validation and test splits stay those of the 24,576 (a longer dataset extends a shorter one)
+    episodes: int = EPISODES
     kl_threshold: float = 2.0
     rec_threshold: float = -6.0
     input_noise: float = 0.05
@@ -83,13 +86,14 @@ RECIPES: dict[str, Recipe] = {
 BACKEND = "auto"  # set by --backend
 
 
-def dataset(robot: str, data_dir: Path, *, progress: bool = True) -> Dataset:
-    """The robot's 24,576 demonstrations (seed 0), simulated once and cached in ``data_dir``."""
-    path = data_dir / f"{robot}.npz"
+def dataset(robot: str, data_dir: Path, *, episodes: int = EPISODES, progress: bool = True) -> Dataset:
+    """The robot's first ``episodes`` demonstrations (seed 0), simulated once and cached in
+    ``data_dir`` (``ROBOT.npz``; ``ROBOT-EPISODES.npz`` for another count)."""
+    path = data_dir / (f"{robot}.npz" if episodes == EPISODES else f"{robot}-{episodes}.npz")
     if path.exists():
         return Dataset.load(path)
     data_dir.mkdir(parents=True, exist_ok=True)
-    return generate_dataset(robot, EPISODES, seed=0, out=path, progress=progress, backend=BACKEND)
+    return generate_dataset(robot, episodes, seed=0, out=path, progress=progress, backend=BACKEND)
 
 
 def _parse_overrides(pairs: list[str]) -> dict:
@@ -102,31 +106,42 @@ def _parse_overrides(pairs: list[str]) -> dict:
     return out
 
 
+def episodes_of(recipe: Recipe, robot: str) -> int:
+    """Episodes simulated for ``robot``: the recipe's for its training robots, else the 24,576."""
+    return recipe.episodes if robot in recipe.train_robots else EPISODES
+
+
 def splits(recipe: Recipe, data_dir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """(train, val, test) arrays in physical units for the recipe's space, and their description."""
     pick = (lambda d: d.ee) if recipe.space == "ee" else (lambda d: d.joints)
-    parts = {robot: dataset(robot, data_dir).split(*SPLIT) for robot in recipe.train_robots}
+    if recipe.episodes < EPISODES:
+        raise SystemExit(
+            f"episodes: at least {EPISODES:,} per robot (for the validation and test splits), got {recipe.episodes}"
+        )
+    train_count = None if recipe.episodes > EPISODES else SPLIT[0]  # None: every episode past val + test
+    parts = {robot: dataset(robot, data_dir, episodes=recipe.episodes).split(train_count, *SPLIT[1:])
+             for robot in recipe.train_robots}  # fmt: skip
     train = np.concatenate([pick(p[0]) for p in parts.values()])
     own = parts[recipe.train_robots[0]]
     val = pick(dataset(recipe.val_robot, data_dir).split(*SPLIT)[1]) if recipe.val_robot else pick(own[1])
     test = pick(dataset(recipe.test_robot, data_dir).split(*SPLIT)[2]) if recipe.test_robot else pick(own[2])
     robots = sorted({*recipe.train_robots, recipe.val_robot or "", recipe.test_robot or ""} - {""})
-    checksums = {r: dataset(r, data_dir).checksum() for r in robots}
+    checksums = {r: dataset(r, data_dir, episodes=episodes_of(recipe, r)).checksum() for r in robots}
     meta = {
         "train_robots": list(recipe.train_robots),
         "val_robot": recipe.val_robot or recipe.train_robots[0],
         "test_robot": recipe.test_robot or recipe.train_robots[0],
-        "episodes_per_robot": EPISODES,
-        "split": list(SPLIT),
+        "episodes_per_robot": recipe.episodes,
+        "split": [len(next(iter(parts.values()))[0]), *SPLIT[1:]],
         "dataset_sha256": checksums,
     }
     return train, val, test, meta
 
 
-def train(name: str, args: argparse.Namespace) -> None:
-    from guided_jax.model import ModelConfig, named_config
-    from guided_jax.train import TrainConfig
-    from guided_jax.train import train as run_training
+def recipe_as_set(name: str, args: argparse.Namespace) -> Recipe:
+    """The recipe ``name`` with ``--set``'s fields: the model's join its ``model_overrides``, so the
+    run's header records the recipe as run."""
+    from guided_jax.model import ModelConfig
 
     recipe = RECIPES[name]
     overrides = _parse_overrides(args.set)
@@ -135,15 +150,24 @@ def train(name: str, args: argparse.Namespace) -> None:
     unknown = set(overrides) - model_keys - recipe_keys
     if unknown:
         raise SystemExit(f"--set: unknown keys {sorted(unknown)}")
-    # the run's header records the recipe as run: --set model fields join its model_overrides
     model_overrides = {**recipe.model_overrides, **{k: v for k, v in overrides.items() if k in model_keys}}
-    recipe = dataclasses.replace(recipe, **{k: v for k, v in overrides.items() if k in recipe_keys},
-                                 model_overrides=model_overrides)  # fmt: skip
-    model_config = dataclasses.replace(named_config(recipe.config, 3 if recipe.space == "ee" else 7), **model_overrides)
+    return dataclasses.replace(recipe, **{k: v for k, v in overrides.items() if k in recipe_keys},
+                               model_overrides=model_overrides)  # fmt: skip
+
+
+def train(name: str, args: argparse.Namespace) -> None:
+    from guided_jax.model import named_config
+    from guided_jax.train import TrainConfig
+    from guided_jax.train import train as run_training
+
+    recipe = recipe_as_set(name, args)
+    model_config = dataclasses.replace(named_config(recipe.config, 3 if recipe.space == "ee" else 7),
+                                       **recipe.model_overrides)  # fmt: skip
     run_name = name + (f"-{args.suffix}" if args.suffix else "")
     train_x, val_x, _, meta = splits(recipe, Path(args.data_dir))
     # every field a recipe shares with TrainConfig (learning rate, thresholds, seed, ...) passes as it is
-    shared = ({f.name for f in dataclasses.fields(TrainConfig)} & recipe_keys) - {"steps"}
+    names = lambda cls: {f.name for f in dataclasses.fields(cls)}  # noqa: E731
+    shared = (names(TrainConfig) & names(Recipe)) - {"steps"}
     cfg = TrainConfig(**{k: getattr(recipe, k) for k in shared}, steps=args.steps or recipe.steps,
                       eval_every=args.eval_every,
                       fused_attention={"auto": None, "on": True, "off": False}[args.fused_attention])  # fmt: skip
@@ -158,9 +182,10 @@ def train(name: str, args: argparse.Namespace) -> None:
 
 
 def data(name: str, args: argparse.Namespace) -> None:
-    recipe = RECIPES[name]
+    recipe = recipe_as_set(name, args)
     for robot in {*recipe.train_robots, recipe.val_robot, recipe.test_robot} - {None}:
-        print(f"{robot}: {len(dataset(robot, Path(args.data_dir), progress=not args.quiet))} episodes")
+        found = dataset(robot, Path(args.data_dir), episodes=episodes_of(recipe, robot), progress=not args.quiet)
+        print(f"{robot}: {len(found)} episodes")
 
 
 def install(name: str, args: argparse.Namespace) -> None:
@@ -200,13 +225,21 @@ def card(name: str, args: argparse.Namespace) -> None:
     if best is None:
         raise SystemExit(f"{name}.log.jsonl has no evaluation at the shipped step {extra['step']}: "
                          f"install the model and its log from the same run")  # fmt: skip
+    segments = _train_segments(log)
     card_json = {"figures": figures, "best_validation": best, "steps_trained": log[-1]["step"],
-                 "train_seconds": log[-1]["seconds"], "config": header["config"], "recipe": extra["recipe"],
+                 "train_seconds": sum(segments), "train_calls": len(segments), "config": header["config"],
+                 "recipe": extra["recipe"],
                  "train_config": extra["train_config"], "data": {k: meta[k] for k in meta}}  # fmt: skip
     (PRETRAINED_DIR / f"{name}.json").write_text(json.dumps(card_json, indent=1) + "\n")
     (PRETRAINED_DIR / f"{name}.md").write_text(_card_markdown(name, recipe, card_json))
     print(json.dumps(figures, indent=1))
     print(f"wrote {PRETRAINED_DIR / (name + '.md')}")
+
+
+def _train_segments(log: list[dict]) -> list[float]:
+    """Wall seconds of each call of a training run, from its log (a resumed run restarts its clock)."""
+    ends = [a["seconds"] for a, b in zip(log, log[1:], strict=False) if b["seconds"] < a["seconds"]]
+    return [*ends, log[-1]["seconds"]]
 
 
 def _summary(values) -> dict:
@@ -218,6 +251,11 @@ def _schedule(tc: dict) -> str:
     if tc.get("lr_schedule", "constant") == "cosine":
         return f"cosine decay to {tc['lr_final_fraction']:g}× over {tc['steps']:,} steps"
     return "constant"
+
+
+def _calls(card: dict) -> str:
+    calls = card.get("train_calls", 1)
+    return f" (over {calls} calls, each resuming the last)" if calls > 1 else ""
 
 
 _METRIC_NAMES = {"val_nll": "validation NLL", "recon_err_mean": "validation reconstruction error"}
@@ -250,8 +288,8 @@ def _card_markdown(name: str, recipe: Recipe, card: dict) -> str:
   heads, velocity tokens {cfg["velocity_tokens"]}, goal-offset tokens {cfg["goal_offset_tokens"]}.
 - RAdam lr {tc["learning_rate"]} ({_schedule(tc)}), batch {tc["batch_size"]}, mixup {tc["mixup"]}, decoder-input
   noise {tc["input_noise"]}, ξ_rec {tc["rec_threshold"]}, ξ_kl {tc["kl_threshold"]};
-  {card["steps_trained"]:,} of {tc["steps"]:,} planned steps in {card["train_seconds"] / 60:.1f} min; shipped weights:
-  the best {_METRIC_NAMES[tc.get("checkpoint_metric", "val_nll")]}, at step {best["step"]:,}.
+  {card["steps_trained"]:,} of {tc["steps"]:,} planned steps in {card["train_seconds"] / 60:.1f} min{_calls(card)};
+  shipped weights: the best {_METRIC_NAMES[tc.get("checkpoint_metric", "val_nll")]}, at step {best["step"]:,}.
 
 ## Validation (at the shipped step, from the training log)
 val NLL {best["val_nll"]:.2f} nats per trajectory (rec {best["val_rec"]:.3f} nats per element, KL

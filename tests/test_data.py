@@ -117,6 +117,19 @@ def test_split_is_deterministic_and_disjoint(panda):
         data.split()  # the default 20,000 / 2,048 / 2,048 needs 24,096 episodes
 
 
+def test_a_longer_dataset_extends_a_shorter_one(panda):
+    """The recipes train on more episodes (``episodes=135_168``) with the validation and test
+    splits of the 24,576: a longer dataset of the same seed starts with the shorter one, even with
+    unstable episodes dropped and other chunk sizes."""
+    strict = dataclasses.replace(SHORT, max_speed=5.5)  # fast moves count as unstable here
+    short = gj.generate_dataset(panda, 10, seed=0, backend="mujoco", config=strict, chunk_size=4)
+    long = gj.generate_dataset(panda, 18, seed=0, backend="mujoco", config=strict, chunk_size=8)
+    assert short.metadata["dropped"] > 0
+    np.testing.assert_array_equal(long.joints[:10], short.joints)
+    for a, b in zip(short.split(train=None, val=3, test=3)[1:], long.split(train=None, val=3, test=3)[1:], strict=True):
+        np.testing.assert_array_equal(a.joints, b.joints)
+
+
 def test_interrupted_run_resumes_to_the_same_file(tmp_path, panda):
     whole = tmp_path / "whole.npz"
     gj.generate_dataset(panda, 20, seed=5, backend="mujoco", config=SHORT, out=whole, chunk_size=6)
