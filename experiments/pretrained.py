@@ -69,10 +69,13 @@ _MULTI = dict(space="ee", val_robot="jaco", test_robot="panda")
 # baselines at the same 3,000 steps. On a GPU, pass --set batch_size=null (the paper's 256 / 128).
 _CPU = dict(batch_size=64)
 RECIPES: dict[str, Recipe] = {
-    # Trained on one H100 shared by 4 runs (benchmarks/RESULTS.md, GPU sweep 2): stopped by its 7.7-minute
-    # limit at 17,500 of the 20,000 planned steps; the shipped weights are its best-validation step 13,500.
-    "panda-ee": Recipe(("panda",), "ee", steps=20_000, lr_schedule="cosine", model_overrides={"embed_dim": 64},
-                       note="Panda end-effector positions (m); trained on one H100 (sharing it with three other runs)"),
+    # Trained on one H200 beside a second run (benchmarks/RESULTS.md, session 27) as two calls of
+    # `benchmarks/gpu_recon.sh OUT MINUTES 64000 0.5 64 0 135168`, the second resuming the first; 135,168
+    # episodes (131,072 for training: on the 20,000 the posterior overfitted, 0.51 cm on training
+    # trajectories against 1.10 on test ones); the shipped weights are the best validation reconstruction.
+    "panda-ee": Recipe(("panda",), "ee", steps=64_000, lr_schedule="cosine", episodes=135_168, nll_beta=0.5,
+                       checkpoint_metric="recon_err_mean", model_overrides={"embed_dim": 64},
+                       note="Panda end-effector positions (m); trained on one H200 (sharing it with a second run)"),
     "panda-joint": Recipe(("panda",), "joint", steps=2_750, **_CPU, note="Panda joint positions (rad)"),
     "iiwa-joint": Recipe(("iiwa",), "joint", steps=2_000, **_CPU, note="KUKA LBR iiwa joint positions (rad)"),
     "multi-ee": Recipe(("iiwa", "ur5e", "sawyer"), **_MULTI, steps=3_000, **_CPU,

@@ -7,7 +7,14 @@ import numpy as np
 import pytest
 
 import guided_jax as gj
-from guided_jax.decode.constraints import SEARCH_MARGIN, Box, Constraints, ViaPoints, as_constraints
+from guided_jax.decode.constraints import (
+    DEFAULT_OBSTACLE_WEIGHT,
+    SEARCH_MARGIN,
+    Box,
+    Constraints,
+    ViaPoints,
+    as_constraints,
+)
 
 INF = np.inf
 
@@ -77,7 +84,8 @@ def test_via_points_and_spheres_accumulate_padded_and_masked():
     np.testing.assert_allclose(cons.via.sigma[:2], [0.01, 0.05])
     np.testing.assert_array_equal(cons.obstacles.active, [True, True, True, False])
     np.testing.assert_allclose(cons.obstacles.radius[:3], [0.1, 0.2, 0.3])
-    np.testing.assert_allclose(cons.obstacles.weight, [1.0, 1e5, 1e5, 0.0])  # each keeps its weight (default 1e5)
+    w = DEFAULT_OBSTACLE_WEIGHT
+    np.testing.assert_allclose(cons.obstacles.weight, [1.0, w, w, 0.0])  # each keeps its weight (else the default)
     # the penalty: gamma_o * max(r_o² - |p - c_o|², 0) summed over spheres, r_o the radius grown
     # by SEARCH_MARGIN (the search keeps that much clear); 0 outside every grown sphere
     r = np.array([0.1, 0.2, 0.3]) * (1 + SEARCH_MARGIN)
@@ -85,7 +93,7 @@ def test_via_points_and_spheres_accumulate_padded_and_masked():
     assert float(cons.obstacles.penalty(jnp.array([0.0, 0.1 * (1 + SEARCH_MARGIN) + 1e-3, 0.0]))) == 0.0
     assert float(cons.obstacles.penalty(jnp.array([0.0, 0.1 + 1e-3, 0.0]))) > 0.0  # in the margin
     np.testing.assert_allclose(cons.obstacles.penalty(jnp.array([0.05, 0.0, 0.0])), r[0] ** 2 - 0.0025, rtol=1e-5)
-    np.testing.assert_allclose(cons.obstacles.penalty(jnp.array([2.0, 0.0, 0.0])), 1e5 * r[2] ** 2, rtol=1e-5)
+    np.testing.assert_allclose(cons.obstacles.penalty(jnp.array([2.0, 0.0, 0.0])), w * r[2] ** 2, rtol=1e-5)
     # a step from (-0.5, 0.05, 0) to (0.5, 0.05, 0) passes 0.05 from the first sphere's centre: both ends
     # are outside every sphere, the swept step is not
     ends = jnp.array([-0.5, 0.05, 0.0]), jnp.array([0.5, 0.05, 0.0])

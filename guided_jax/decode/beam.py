@@ -57,7 +57,7 @@ def candidate_draws(keys, d: int):
 # other candidate from an EXPLORE_NEAR_OBSTACLES times wider predictive. Scores stay
 # log p - penalty under the model's own predictive.
 OBSTACLE_LOOKAHEAD = 10
-EXPLORE_NEAR_OBSTACLES = 3.0
+EXPLORE_NEAR_OBSTACLES = 10.0  # 3 until session 27's sharper panda-ee: a predictive std of ~0.4 cm
 NEAR_MARGIN = 0.65  # 1.5 radii grown by the 10 % SEARCH_MARGIN, as measured
 
 

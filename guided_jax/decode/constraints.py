@@ -33,9 +33,11 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 VIA_METHODS = ("bridge", "gaussian")
-# Beam-search penalty gamma (m^-2) of a sphere: gamma (r² - d²) must outweigh log-density differences of a
-# few nats for centimetre penetrations of a 5 cm sphere (1e3 gives 0.9 nats for 1 cm; 1e5 gives 90).
-DEFAULT_OBSTACLE_WEIGHT = 1e5
+# Beam-search penalty gamma (m^-2) of a sphere: gamma (r² - d²) must outweigh the log-density a beam
+# gives up to leave the model's path (1e5 gives 90 nats for a 1 cm penetration of a 5 cm sphere). With
+# the sharper panda-ee of session 27 (0.9 cm reconstruction), beams at 1e5 and 1e6 still went through the
+# sphere in a third of the problems (experiments/RESULTS.md, Obstacles).
+DEFAULT_OBSTACLE_WEIGHT = 1e7
 
 
 def _is_concrete(*values) -> bool:
