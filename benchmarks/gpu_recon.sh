@@ -1,17 +1,17 @@
 #!/usr/bin/env bash
-# Issue 3's reconstruction target on one GPU: the shipped `panda-ee` recipe (batch 256, cosine lr
-# over STEPS) at embed_dim WIDTH (default 64, the shipped width) with the beta-NLL's gradient
-# weighting (TrainConfig.nll_beta = BETA; the CPU probe in benchmarks/RESULTS.md, session 12, used
+# Issue 3's reconstruction target on one GPU: the `panda-ee` recipe (batch 256, cosine lr over
+# STEPS, the checkpoint picked by the validation reconstruction error) at embed_dim WIDTH (default 64,
+# the shipped width), with the beta-NLL's gradient weighting (TrainConfig.nll_beta = BETA, default
 # 0.5), PASSES rollout passes (TrainConfig.rollout_passes, parallel scheduled sampling; default 0)
 # and EPISODES simulated Panda episodes (default 24,576: 20,000 for training; more join the training
-# split, the validation and test splits staying the same),
-# the checkpoint picked by the validation reconstruction error, stopped after MINUTES at the latest:
+# split, the validation and test splits staying the same), stopped after MINUTES at the latest:
 #   bash benchmarks/gpu_recon.sh OUTDIR MINUTES STEPS [BETA] [WIDTH] [PASSES] [EPISODES]
-# Then, on any machine: python benchmarks/recon_breakdown.py --model OUTDIR/panda-ee-beta<BETA>-w<WIDTH>[-r<PASSES>][-e<EPISODES>].gjm
-# --count 2048 (the shipped model: 2.99 cm). Simulates the dataset first if it is missing (MuJoCo C,
-# ~10 s); two runs may share a GPU once it exists. An existing run folder is resumed from its last checkpoint,
-# so a schedule longer than one device call runs as the same command twice (session 26: OUT 8 34000 0.5 128,
-# 23,000 steps in the first call, beside a second run).
+# Then, on any machine: python benchmarks/recon_breakdown.py --model
+# OUTDIR/panda-ee-beta<BETA>-w<WIDTH>[-r<PASSES>][-e<EPISODES>].gjm --count 2048. Simulates the dataset
+# first if it is missing (MuJoCo C: 100 s for 135,168 episodes on 16 cores); two runs may share a GPU
+# once it exists. An existing run folder is resumed from its last checkpoint, so a schedule longer than
+# one device call runs as the same command twice. The shipped `panda-ee` (session 27: 0.89 cm on the
+# test set) is `OUT MINUTES 64000 0.5 64 0 135168`, run twice beside a width-128 run.
 set -euo pipefail
 out=${1:?usage: gpu_recon.sh OUTDIR MINUTES STEPS [BETA] [WIDTH] [PASSES] [EPISODES]}
 minutes=${2:?MINUTES}
