@@ -4,8 +4,11 @@
 episodes and generates one trajectory per scenario: a prior sample, the demonstration's
 posterior, a position cuboid, velocity and acceleration bounds (paper Table I), a via point
 off the path (Brownian bridge) and sphere obstacles on the path (beam search). Every guided
-scenario uses the prior sample's key, so it shares the prior sample's latent and only the
-guidance differs; the bounds, via point and obstacles are placed against that unguided path.
+scenario adapts the demonstration: it takes the posterior's latent (and the same key), so only
+the guidance differs from the unguided posterior path, against which the bounds, via point and
+obstacles are placed. (A prior sample may leave the robot's reach: on 512 test problems, 11 % of
+session 27's ``panda-ee`` prior samples passed more than 1 m from the Panda's shoulder, 0.333 m
+above its base, and no posterior did.)
 One trajectory (the obstacle-avoiding one) is then executed on the simulated Panda
 (:func:`guided_jax.execute.track_ee_path`). Writes ``paths_3d.png``, ``axes.png``,
 ``tracking.png`` and ``results.json`` into ``out_dir`` and prints a summary table.
@@ -29,7 +32,7 @@ from guided_jax.model.trained import TrajectoryModel
 PRETRAINED_NAME = "panda-ee"
 SAMPLE_INTERVAL = EpisodeConfig().sample_interval  # s between setpoints (0.05), as in the demonstrations
 VELOCITY_BOUND, ACCELERATION_BOUND = 0.05, 0.02  # m per step and per step² (paper Table I)
-VIA_OFFSET = 0.10  # m off the unguided path, half way along it
+VIA_OFFSET = 0.10  # m off the unguided (posterior) path, half way along it
 OBSTACLE_RADIUS = 0.05  # m
 IK_TOLERANCE = 0.005  # m: an IK solution further than this from the path is reported as a miss
 OBSTACLE_FRACTIONS = (1 / 3, 2 / 3)  # where spheres sit on the unguided path, as fractions of its length
@@ -134,19 +137,21 @@ def violations(traj: np.ndarray, cons: Constraints) -> dict[str, float]:
     }
 
 
-def scenarios(demo: np.ndarray, prior_path: np.ndarray, beam_size: int = BEAM_SIZE) -> list[Scenario]:
-    """The guided scenarios for one demonstration (T, 3) and the unguided path (T, 3) of its start and goal."""
-    t_via = int(arc_index(prior_path, 0.5))
-    centers, radii = obstacles_on(prior_path)
+def scenarios(demo: np.ndarray, unguided: np.ndarray, beam_size: int = BEAM_SIZE) -> list[Scenario]:
+    """The guided scenarios adapting one demonstration (T, 3), placed against ``unguided`` (T, 3), the
+    demonstration's posterior path."""
+    t_via = int(arc_index(unguided, 0.5))
+    centers, radii = obstacles_on(unguided)
     make = lambda **kw: Constraints.create(3, **SHAPES, **kw)  # noqa: E731
     v, a = VELOCITY_BOUND, ACCELERATION_BOUND
     spheres = make(obstacle_centers=centers, obstacle_radii=radii)
+    via = make(via_times=[t_via], via_positions=[via_point(unguided, t_via)])
+    bounds = make(velocity=(-v, v), acceleration=(-a, a))
     return [
-        Scenario("demonstration posterior", (), make(), demo=demo),
-        Scenario("position cuboid", ("position",), make(position=position_box(prior_path))),
-        Scenario("velocity + acceleration", ("velocity", "acceleration"), make(velocity=(-v, v), acceleration=(-a, a))),
-        Scenario("via point (bridge)", ("via",), make(via_times=[t_via], via_positions=[via_point(prior_path, t_via)])),
-        Scenario(f"obstacles, beam {beam_size}", ("obstacles",), spheres, beam_size, BEAM_TEMPERATURE),
+        Scenario("position cuboid", ("position",), make(position=position_box(unguided)), demo=demo),
+        Scenario("velocity + acceleration", ("velocity", "acceleration"), bounds, demo=demo),
+        Scenario("via point (bridge)", ("via",), via, demo=demo),
+        Scenario(f"obstacles, beam {beam_size}", ("obstacles",), spheres, beam_size, BEAM_TEMPERATURE, demo=demo),
     ]
 
 
@@ -251,16 +256,18 @@ def run_demo(
     say(f"demonstration: episode {index} of {episodes} simulated (seed {seed}), {np.linalg.norm(goal - start):.3f} m")
 
     key = jax.random.key(seed)
-    prior = Scenario("prior sample", (), Constraints.create(3, **SHAPES))
+    free = Constraints.create(3, **SHAPES)
+    unguided = [Scenario("prior sample", (), free), Scenario("demonstration posterior", (), free, demo=demo)]
     rows, paths = [], {}
-    row, prior_path = _run(model, start, goal, prior, key, repeats, data.horizon)
-    rows.append(row)
-    paths[prior.name] = prior_path
-    all_scenarios = [prior, *scenarios(demo, prior_path, beam_size)]
-    for scenario in all_scenarios[1:]:
+    for scenario in unguided:
+        row, paths[scenario.name] = _run(model, start, goal, scenario, key, repeats, data.horizon)
+        rows.append(row)
+    posterior_path = paths["demonstration posterior"]
+    all_scenarios = [*unguided, *scenarios(demo, posterior_path, beam_size)]
+    for scenario in all_scenarios[2:]:
         say(f"generating: {scenario.name}")
         row, paths[scenario.name] = _run(model, start, goal, scenario, key, repeats, data.horizon)
-        row["unguided_violation"] = {k: violations(prior_path, scenario.constraints)[k] for k in scenario.kinds}
+        row["unguided_violation"] = {k: violations(posterior_path, scenario.constraints)[k] for k in scenario.kinds}
         row["constraint_values"] = _jsonable(scenario.constraints)
         rows.append(row)
 
@@ -335,7 +342,7 @@ def summary_table(results: dict) -> str:
     fmt = lambda r: "  ".join(str(c).ljust(w) if i == 0 else str(c).rjust(w) for i, (c, w) in enumerate(zip(r, widths)))  # noqa: E731
     text = [fmt(header), "  ".join("-" * w for w in widths), *map(fmt, lines)]
     text.append("violations: mm (position, via, obstacle depth), mm/step (vel), mm/step² (acc); "
-                "unguided: the prior sample against the same constraints")  # fmt: skip
+                "unguided: the demonstration posterior against the same constraints")  # fmt: skip
     ex = results.get("execution")
     if ex:
         mm = lambda key, digits: "n/a" if ex[key] is None or not np.isfinite(ex[key]) else f"{1e3 * ex[key]:.{digits}f}"  # noqa: E731

@@ -44,11 +44,12 @@ def _draw_constraints(ax, cons) -> None:
 
 
 def plot_paths(path: Path, demo: np.ndarray, paths: dict, scenarios: list, measured: np.ndarray | None) -> None:
-    """One 3-D panel per scenario: its path, the prior sample, the demonstration and the constraints."""
+    """One 3-D panel per scenario: its path, the unguided one it adapts (the second scenario's: the
+    demonstration posterior), the demonstration and the constraints."""
     cols = 3
     rows = -(-len(scenarios) // cols)
     fig = plt.figure(figsize=(5 * cols, 4.6 * rows))
-    prior = paths[scenarios[0].name]
+    unguided = paths[scenarios[1].name]
     points = np.concatenate([demo, *paths.values()])
     center, half = 0.5 * (points.min(0) + points.max(0)), 0.55 * (points.max(0) - points.min(0)).max()
     for i, scenario in enumerate(scenarios):
@@ -57,10 +58,10 @@ def plot_paths(path: Path, demo: np.ndarray, paths: dict, scenarios: list, measu
                zlim=(center[2] - half, center[2] + half))  # fmt: skip
         ax.set_box_aspect((1, 1, 1))  # equal scales: spheres look round
         ax.plot(*demo.T, color=COLORS["demo"], lw=1, label="demonstration")
-        if i > 0:
-            ax.plot(*prior.T, color=COLORS["prior"], lw=1, ls="--", label="prior sample")
+        if i > 1:
+            ax.plot(*unguided.T, color=COLORS["prior"], lw=1, ls="--", label=f"unguided ({scenarios[1].name})")
         traj = paths[scenario.name]
-        ax.plot(*traj.T, color=COLORS["guided" if i else "prior"], lw=2, marker=".", ms=3, label=scenario.name)
+        ax.plot(*traj.T, color=COLORS["guided" if i > 1 else "prior"], lw=2, marker=".", ms=3, label=scenario.name)
         if measured is not None and i == len(scenarios) - 1:
             ax.plot(*measured.T, color=COLORS["measured"], lw=1, ls=":", label="executed (measured)")
         ax.scatter(*traj[0], color="tab:green", s=40, label="start")
@@ -77,11 +78,12 @@ def plot_paths(path: Path, demo: np.ndarray, paths: dict, scenarios: list, measu
 
 
 def plot_axes(path: Path, paths: dict, scenarios: list) -> None:
-    """Rows: position, velocity and acceleration per step; columns x, y, z; bounds dashed."""
+    """Rows: position, velocity and acceleration per step; columns x, y, z; bounds dashed; the
+    unguided path (the second scenario's) thin."""
     by_kind = {k: s for s in scenarios for k in s.kinds}
-    prior = paths[scenarios[0].name]
+    unguided = paths[scenarios[1].name]
     fig, axes = plt.subplots(3, 3, figsize=(14, 9), sharex=True)
-    t = np.arange(len(prior))
+    t = np.arange(len(unguided))
     rows = (
         ("position (m)", lambda p: p, t, [by_kind.get("position"), by_kind.get("via")], "position"),
         ("velocity (m/step)", lambda p: np.diff(p, axis=0), t[1:], [by_kind.get("velocity")], "velocity"),
@@ -92,7 +94,7 @@ def plot_axes(path: Path, paths: dict, scenarios: list) -> None:
         shown = [s for s in shown if s is not None]
         for d in range(3):
             ax = axes[r, d]
-            ax.plot(times, derive(prior)[:, d], color=COLORS["prior"], lw=1, label="prior sample")
+            ax.plot(times, derive(unguided)[:, d], color=COLORS["prior"], lw=1, label=scenarios[1].name)
             for s, color in zip(shown, ("tab:orange", "tab:purple")):
                 ax.plot(times, derive(paths[s.name])[:, d], color=color, lw=1.5, label=s.name)
                 box = getattr(s.constraints, bound)

@@ -22,7 +22,7 @@ def test_demo_runs_end_to_end_and_writes_its_files(tmp_path):
     assert len(rows) == 6 and len(saved["paths"]) == 6
     # hard constraints hold whatever the model: the truncated position bound and the bridge's via point
     assert rows["position cuboid"]["satisfied"] and rows["via point (bridge)"]["satisfied"]
-    assert rows["via point (bridge)"]["unguided_violation"]["via"] > 0.05  # placed 10 cm off the prior path
+    assert rows["via point (bridge)"]["unguided_violation"]["via"] > 0.05  # 10 cm off the posterior path
     assert rows["position cuboid"]["constraint_values"]["position"][0][0] is not None
     ex = saved["execution"]
     assert isinstance(ex["stable"], bool) and np.isfinite(ex["bare_pd_max_error_m"])
