@@ -121,21 +121,20 @@ def splits(recipe: Recipe, data_dir: Path) -> tuple[np.ndarray, np.ndarray, np.n
         raise SystemExit(
             f"episodes: at least {EPISODES:,} per robot (for the validation and test splits), got {recipe.episodes}"
         )
-    train_count = None if recipe.episodes > EPISODES else SPLIT[0]  # None: every episode past val + test
-    parts = {robot: dataset(robot, data_dir, episodes=recipe.episodes).split(train_count, *SPLIT[1:])
-             for robot in recipe.train_robots}  # fmt: skip
-    train = np.concatenate([pick(p[0]) for p in parts.values()])
-    own = parts[recipe.train_robots[0]]
-    val = pick(dataset(recipe.val_robot, data_dir).split(*SPLIT)[1]) if recipe.val_robot else pick(own[1])
-    test = pick(dataset(recipe.test_robot, data_dir).split(*SPLIT)[2]) if recipe.test_robot else pick(own[2])
     robots = sorted({*recipe.train_robots, recipe.val_robot or "", recipe.test_robot or ""} - {""})
-    checksums = {r: dataset(r, data_dir, episodes=episodes_of(recipe, r)).checksum() for r in robots}
+    loaded = {r: dataset(r, data_dir, episodes=episodes_of(recipe, r)) for r in robots}  # each read once
+    # every episode past validation and test trains, where the recipe simulates more than the 24,576
+    parts = {r: d.split(None if len(d) > EPISODES else SPLIT[0], *SPLIT[1:]) for r, d in loaded.items()}
+    train = np.concatenate([pick(parts[r][0]) for r in recipe.train_robots])
+    val = pick(parts[recipe.val_robot or recipe.train_robots[0]][1])
+    test = pick(parts[recipe.test_robot or recipe.train_robots[0]][2])
+    checksums = {r: d.checksum() for r, d in loaded.items()}
     meta = {
         "train_robots": list(recipe.train_robots),
         "val_robot": recipe.val_robot or recipe.train_robots[0],
         "test_robot": recipe.test_robot or recipe.train_robots[0],
         "episodes_per_robot": recipe.episodes,
-        "split": [len(next(iter(parts.values()))[0]), *SPLIT[1:]],
+        "split": [len(parts[recipe.train_robots[0]][0]), *SPLIT[1:]],
         "dataset_sha256": checksums,
     }
     return train, val, test, meta
