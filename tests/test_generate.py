@@ -526,3 +526,54 @@ def test_a_generator_equals_generate(model):
         gen(start.at[0].set(jnp.nan), goal, key=key)
     with pytest.raises(ValueError, match="concrete model"):
         jax.jit(lambda mm: gj.Generator(mm))(m)
+
+
+@pytest.mark.parametrize("beams", [1, 4])
+def test_beam_search_log_prob_is_its_trajectorys_log_density(model, beams):
+    """The best beam's log-probability is the model's log-density of the trajectory returned,
+    teacher-forced through the whole-prefix decoder: its samples are one lineage, in order, the
+    last one chosen without a decoder step of its own (its predictive would be the goal's)."""
+    from guided_jax.decode.generate import latent
+    from guided_jax.train.losses import gaussian_nll
+
+    m, data = model
+    demo = jnp.asarray(data.ee[3])  # the posterior mean: a known latent
+    start, goal = demo[0], demo[-1]
+    sphere = gj.SphereObstacles(0.5 * (start + goal)[None], jnp.array([0.03]))
+    result = generate(m, start, goal, [sphere], key=jax.random.key(21), demo=demo, beam_size=beams, horizon=H)
+    z = latent(m, start, goal, jax.random.key(0), demo, H, True)
+    x = m.normalizer.encode(result.trajectory)
+    mean, std = m.cvae.teacher_forced(x, z)
+    density = -gaussian_nll(x[1:-1], mean, std).sum() - (H - 2) * jnp.log(m.normalizer.scale).sum()
+    np.testing.assert_allclose(result.log_prob, density, rtol=1e-5, atol=1e-3)
+
+
+def test_generate_keeps_a_models_arrays_while_it_lives_and_runs_traced(model):
+    """generate() flattens a concrete model once, dense layers input-major and without the
+    posterior encoder unless a demonstration is given, and keeps that while the model lives; a
+    model traced under jit goes the same way, flattened in its trace, with the same results."""
+    import gc
+
+    from guided_jax.decode.generate import _flat_model, _flat_models
+    from guided_jax.model.attention import Dense
+
+    m, data = model
+    start, goal = jnp.asarray(data.ee[4, 0]), jnp.asarray(data.ee[4, -1])
+    treedef, leaves = _flat_model(m, False)
+    assert _flat_model(m, False)[1] is leaves and len(_flat_model(m, True)[1]) > len(leaves)
+    flat = jax.tree.unflatten(treedef, leaves)
+    assert flat.cvae.posterior_net is None
+    assert not any(isinstance(a, Dense) for a in jax.tree.leaves(flat, is_leaf=lambda a: isinstance(a, Dense)))
+    sphere = [gj.SphereObstacles(0.5 * (start + goal)[None], jnp.array([0.03]))]
+    kwargs = dict(key=jax.random.key(22), beam_size=3, horizon=H)
+    eager = generate(m, start, goal, sphere, **kwargs)
+    traced = jax.jit(lambda mm: generate(mm, start, goal, sphere, **kwargs))(m)
+    for a, b in zip(jax.tree.leaves(eager), jax.tree.leaves(traced), strict=True):
+        np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), rtol=1e-5, atol=1e-6)
+    copy = jax.tree.map(jnp.array, m)  # another model object: its own entry, gone with it
+    generate(copy, start, goal, sphere, **kwargs)
+    key = (id(copy), False)
+    assert key in _flat_models
+    del copy
+    gc.collect()
+    assert key not in _flat_models

@@ -316,22 +316,25 @@ def beam_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, z
         return beam_predictive(mean, std, x_t, x_prev, j, ncons, cons, norm, temperature, kinematics, goal=g,
                                horizon=horizon, candidates=S)  # fmt: skip
 
-    def step(state, inputs):
-        cache, mean, std, x_t, x_prev, pred, score, logp, body, feasible = state
-        j, u = inputs
+    def select(pred, mean, std, x_t, score, j, u):
+        """The top S of the candidates of sample j: their scores, parents, samples, log-densities
+        and feasibility."""
         if fused:
             top_score, index, x, x_logp = select_candidates(u, pred, mean, std, x_t, score, j, cons, norm, goal=g,
                                                             horizon=horizon, k=S)  # fmt: skip
             parent = index // S
-            x_ok = pred.guided.feasible[parent]
-        else:
-            cand, cand_ok, cand_logp, total = score_predictive(
-                u, pred, mean, std, x_t, score, j, cons, norm, kinematics, goal=g, horizon=horizon
-            )  # (S, S, d), (S, S), (S, S), (S, S)
-            top_score, index = top_k(total.reshape(-1), S)
-            parent = index // S
-            x = cand.reshape(-1, cand.shape[-1])[index]
-            x_logp, x_ok = cand_logp.reshape(-1)[index], cand_ok.reshape(-1)[index]
+            return top_score, parent, x, x_logp, pred.guided.feasible[parent]
+        cand, cand_ok, cand_logp, total = score_predictive(
+            u, pred, mean, std, x_t, score, j, cons, norm, kinematics, goal=g, horizon=horizon
+        )  # (S, S, d), (S, S), (S, S), (S, S)
+        top_score, index = top_k(total.reshape(-1), S)
+        x = cand.reshape(-1, cand.shape[-1])[index]
+        return top_score, index // S, x, cand_logp.reshape(-1)[index], cand_ok.reshape(-1)[index]
+
+    def step(state, inputs):
+        cache, mean, std, x_t, x_prev, pred, score, logp, body, feasible = state
+        j, u = inputs
+        top_score, parent, x, x_logp, x_ok = select(pred, mean, std, x_t, score, j, u)
         body = body.at[j - 1].set(x) if lineage else body[parent].at[:, j - 1].set(x)
         logp = logp[parent] + x_logp
         feasible = feasible[parent] & x_ok
@@ -340,15 +343,18 @@ def beam_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, z
         pred = predictive(mean, std, x, x_prev, j + 1)  # the next step's (carried: see BeamPredictive)
         return (cache, mean, std, x, x_prev, pred, top_score, logp, body, feasible), None
 
-    steps = jnp.arange(1, horizon - 1)
+    last = horizon - 2  # the last sample is selected but not decoded: its predictive would be the goal's
     draws = jax.vmap(lambda k: step_draws(k, S, S, s.shape[0]))(threefry.split(key, horizon - 2))
     state = (cache, mean, std, x_t, x_prev, predictive(mean, std, x_t, x_prev, 1), score, logp, body, feasible)
-    (cache, *_, score, logp, body, feasible), _ = jax.lax.scan(step, state, (steps, draws))
+    state, _ = jax.lax.scan(step, state, (jnp.arange(1, last), draws[:-1]))
+    cache, mean, std, x_t, _, pred, score, logp, body, feasible = state
+    score, parent, x, x_logp, x_ok = select(pred, mean, std, x_t, score, last, draws[-1])
     best = jnp.argmax(score)
-    if lineage:  # sample j (1 .. horizon - 2) is the token at cache position j + 1
-        body = body[jnp.arange(horizon - 2), cache.ancestors[best, 2:horizon]]
+    logp, feasible, history = logp[parent] + x_logp, feasible[parent] & x_ok, parent[best]
+    if lineage:  # sample j (1 .. horizon - 3) is the token at cache position j + 1
+        body = jnp.concatenate([body[jnp.arange(last - 1), cache.ancestors[history, 2 : last + 1]], x[best][None]])
     else:
-        body = body[best]
+        body = body[history].at[last - 1].set(x[best])
     traj = norm.decode(jnp.concatenate([s[None], body, g[None]]))
     sat = _satisfaction(traj, cons, kinematics)._replace(feasible=feasible[best])
     return GenerateResult(traj, logp[best] - (horizon - 2) * jnp.log(norm.scale).sum(), sat)

@@ -33,6 +33,7 @@ from guided_jax.decode.constraints import (
     known_kind,
     nearest_on_segment,
 )
+from guided_jax.decode.kept import KeptWhileAlive
 from guided_jax.decode.truncated import Truncation, truncated_quantile, truncation, uniform
 from guided_jax.model.attention import input_major
 from guided_jax.model.trained import TrajectoryModel
@@ -305,9 +306,37 @@ def _generate_program(model, start, goal, cons, key, demo, temperature, joint_ra
     return run(model, start, goal, cons, k_steps, z, temperature, kinematics, horizon, beams, weights)
 
 
+def _generate_of_leaves(treedef, leaves, *args, **static) -> GenerateResult:
+    """:func:`_generate_program` of the model ``jax.tree.unflatten(treedef, leaves)``."""
+    return _generate_program(jax.tree.unflatten(treedef, leaves), *args, **static)
+
+
 # The one compiled program behind generate() (one per model structure and static arguments; new
-# start, goal, constraint values and keys reuse it). Traces counted: eqx.debug.get_num_traces(_generate.__wrapped__)
-_generate = jax.jit(eqx.debug.assert_max_traces(_generate_program, max_traces=None), static_argnames=STATIC)
+# start, goal, constraint values and keys reuse it). It takes the model as (structure, arrays):
+# see _flat_model. Traces counted: eqx.debug.get_num_traces(_generate.__wrapped__)
+_generate = jax.jit(eqx.debug.assert_max_traces(_generate_of_leaves, max_traces=None), static_argnums=(0,),
+                    static_argnames=STATIC)  # fmt: skip
+
+# A concrete model's structure and arrays as generate() passes them, kept for the last few models
+# (an immutable pytree: the same object, the same arrays) while they live: flattening the model's
+# ~100 Equinox modules cost ~150 us per call on this CPU, and the weights' transposes in every
+# call's program ~100 us more (benchmarks/RESULTS.md, session 28).
+_flat_models = KeptWhileAlive(4)
+
+
+def _flat_model(model: TrajectoryModel, use_demo: bool) -> tuple:
+    """(treedef, leaves) of ``model`` for :func:`_generate`: its dense layers input-major (their
+    weights transposed once, here), without the posterior encoder unless ``use_demo`` (fewer
+    arrays to pass); kept while the model lives where its leaves are concrete."""
+    kept = _flat_models.get(model, use_demo)
+    if kept is not None:
+        return kept
+    used = model if use_demo else eqx.tree_at(lambda m: m.cvae.posterior_net, model, None)
+    leaves, treedef = jax.tree.flatten(input_major(used))
+    leaves = tuple(leaves)
+    if _is_concrete(*leaves):  # a traced model (generate under jit with the model traced) is new each trace
+        _flat_models.put(model, (treedef, leaves), use_demo)
+    return treedef, leaves
 
 
 def generate(
@@ -343,7 +372,7 @@ def generate(
     """
     args, static = _arguments(model, start, goal, constraints, key, demo, beam_size, search, temperature, horizon,
                               joint_limits)  # fmt: skip
-    return _generate(model, *args, _packed_weights(model), **static)
+    return _generate(*_flat_model(model, static["use_demo"]), *args, _packed_weights(model), **static)
 
 
 class Generator:
