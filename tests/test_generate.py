@@ -577,3 +577,17 @@ def test_generate_keeps_a_models_arrays_while_it_lives_and_runs_traced(model):
     del copy
     gc.collect()
     assert key not in _flat_models
+
+
+def test_a_constraints_value_checked_once_is_checked_again_for_another_horizon(model):
+    """generate() skips the checks of a Constraints value it has checked for the same horizon
+    (kept while the value lives), never those for another horizon; inputs passed as they are
+    (float32 arrays) give what converted ones give."""
+    m, data = model
+    start, goal = jnp.asarray(data.ee[5, 0]), jnp.asarray(data.ee[5, -1])
+    cons = Constraints.combine(3, [gj.ViaPoint(10, 0.5 * (start + goal))])
+    kept = generate(m, start, goal, cons, key=jax.random.key(23), horizon=H)
+    again = generate(m, np.asarray(start, np.float64), np.asarray(goal), cons, key=jax.random.key(23), horizon=H)
+    np.testing.assert_array_equal(kept.trajectory, again.trajectory)
+    with pytest.raises(ValueError, match="outside 1 .. 6"):
+        generate(m, start, goal, cons, key=jax.random.key(23), horizon=8)

@@ -423,7 +423,7 @@ def _arguments(model, start, goal, constraints, key, demo, beam_size, search, te
     _check_key(key)
     if not isinstance(joint_limits, bool):
         raise ValueError(f"joint_limits must be True or False, got {joint_limits!r}")
-    constraints = as_constraints(constraints, d, horizon)
+    constraints = _checked_constraints(constraints, d, horizon)
     if search == "cbs" and _is_concrete(constraints.via.active) and not np.asarray(constraints.via.active).any():
         raise ValueError('search="cbs" needs at least one via point (constraints with a ViaPoint); use search="beam"')
     use_demo = demo is not None
@@ -440,6 +440,22 @@ def _arguments(model, start, goal, constraints, key, demo, beam_size, search, te
         kinds |= {"bounds"}
     static = dict(horizon=horizon, beams=beam_size, search=search, use_demo=use_demo, kinds=kinds)
     return (start, goal, constraints, key, demo, _scalar(temperature), joint_range, kinematics), static
+
+
+# The last few Constraints values checked by generate(), while they live (immutable: the same
+# object, the same checks; ~30 us a call on this CPU), as stream_step keeps its own.
+_checked_values = KeptWhileAlive(8)
+
+
+def _checked_constraints(constraints, d: int, horizon: int) -> Constraints:
+    """``as_constraints(constraints, d, horizon)``, its checks skipped for a concrete
+    ``Constraints`` value already checked for ``d`` and ``horizon``."""
+    if isinstance(constraints, Constraints) and _checked_values.get(constraints, d, horizon):
+        return constraints
+    checked = as_constraints(constraints, d, horizon)
+    if checked is constraints and _is_concrete(*jax.tree.leaves(checked)):
+        _checked_values.put(constraints, True, d, horizon)
+    return checked
 
 
 _last_kinds: tuple | None = None  # (weak reference to a Constraints value, its kinds)
@@ -475,6 +491,8 @@ def _point(value, d: int, name: str, space: str) -> Array:
         raise ValueError(f"{name} must have shape ({d},) for this {space} model, got {jnp.shape(value)}")
     if _is_concrete(value) and not np.isfinite(np.asarray(value)).all():
         raise ValueError(f"{name} must be finite")
+    if isinstance(value, jax.Array) and value.dtype == jnp.float32 and not value.weak_type:
+        return value  # as it is: jnp.asarray would cost ~20 us per call on this CPU
     return jnp.asarray(value, jnp.float32)
 
 
