@@ -238,7 +238,8 @@ def test_constraint_kinds_are_read_from_concrete_values():
     spheres = Constraints.combine(3, [gj.SphereObstacles(jnp.zeros(3), 0.1)], max_obstacles=3)
     assert kinds_present(spheres) == {"obstacles"}
     padded = Constraints.combine(3, [gj.ViaPoint(3, jnp.zeros(3))], max_obstacles=2)  # spheres all inactive
-    assert kinds_present(padded) == frozenset()
+    assert kinds_present(padded) == {"via"}
+    assert kinds_present(Constraints.combine(3, [], max_via=2)) == frozenset()  # via points all inactive
     assert jax.jit(lambda c: kinds_present(c) is None)(spheres)
 
 

@@ -331,23 +331,34 @@ def beam_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, z
         x = cand.reshape(-1, cand.shape[-1])[index]
         return top_score, index // S, x, cand_logp.reshape(-1)[index], cand_ok.reshape(-1)[index]
 
+    # Where the candidates are drawn in the selection's call (no bounds), a step's predictive is
+    # computed where it is used; otherwise it is carried from the step before (see BeamPredictive).
+    # Carried, XLA copied the values it holds unchanged (the model's std, True) into the loop's state.
+    carried = not (fused and _known_unbounded(cons))
+
     def step(state, inputs):
         cache, mean, std, x_t, x_prev, pred, score, logp, body, feasible = state
         j, u = inputs
+        pred = pred if carried else predictive(mean, std, x_t, x_prev, j)
         top_score, parent, x, x_logp, x_ok = select(pred, mean, std, x_t, score, j, u)
-        body = body.at[j - 1].set(x) if lineage else body[parent].at[:, j - 1].set(x)
+        if lineage:  # j - 1 is in range: an update without .at's bounds check (three ops a step)
+            body = jax.lax.dynamic_update_index_in_dim(body, x, j - 1, 0)
+        else:
+            body = jax.lax.dynamic_update_index_in_dim(body[parent], x, j - 1, 1)
         logp = logp[parent] + x_logp
         feasible = feasible[parent] & x_ok
         cache, mean, std = decode_beams(decoder, cache, x, parent)  # the parents' caches gathered in
         x_prev = x_t[parent]
-        pred = predictive(mean, std, x, x_prev, j + 1)  # the next step's (carried: see BeamPredictive)
+        pred = predictive(mean, std, x, x_prev, j + 1) if carried else None  # the next step's
         return (cache, mean, std, x, x_prev, pred, top_score, logp, body, feasible), None
 
     last = horizon - 2  # the last sample is selected but not decoded: its predictive would be the goal's
     draws = jax.vmap(lambda k: step_draws(k, S, S, s.shape[0]))(threefry.split(key, horizon - 2))
-    state = (cache, mean, std, x_t, x_prev, predictive(mean, std, x_t, x_prev, 1), score, logp, body, feasible)
+    first = predictive(mean, std, x_t, x_prev, 1) if carried else None
+    state = (cache, mean, std, x_t, x_prev, first, score, logp, body, feasible)
     state, _ = jax.lax.scan(step, state, (jnp.arange(1, last), draws[:-1]))
-    cache, mean, std, x_t, _, pred, score, logp, body, feasible = state
+    cache, mean, std, x_t, x_prev, pred, score, logp, body, feasible = state
+    pred = pred if carried else predictive(mean, std, x_t, x_prev, last)
     score, parent, x, x_logp, x_ok = select(pred, mean, std, x_t, score, last, draws[-1])
     best = jnp.argmax(score)
     logp, feasible, history = logp[parent] + x_logp, feasible[parent] & x_ok, parent[best]

@@ -443,9 +443,10 @@ def _spheres(centers, radii, weights, size: int) -> Spheres:
 def kinds_present(cons: "Constraints") -> frozenset | None:
     """The kinds of constraint a concrete ``cons`` holds: "bounds" where a position, velocity or
     acceleration bound is finite, "motion bounds" where a velocity or acceleration one is,
-    "obstacles" where a sphere is active; None where its values are traced."""
+    "obstacles" where a sphere is active, "via" where a via point is; None where its values are
+    traced."""
     boxes = (cons.position, cons.velocity, cons.acceleration)
-    leaves = [cons.obstacles.active, *(a for box in boxes for a in (box.lower, box.upper))]
+    leaves = [cons.obstacles.active, cons.via.active, *(a for box in boxes for a in (box.lower, box.upper))]
     if not _is_concrete(*leaves):
         return None
     finite = [
@@ -454,6 +455,7 @@ def kinds_present(cons: "Constraints") -> frozenset | None:
     kinds = {"bounds"} if any(finite) else set()
     kinds |= {"motion bounds"} if finite[1] or finite[2] else set()
     kinds |= {"obstacles"} if bool(np.asarray(cons.obstacles.active).any()) else set()
+    kinds |= {"via"} if bool(np.asarray(cons.via.active).any()) else set()
     return frozenset(kinds)
 
 

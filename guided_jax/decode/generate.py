@@ -152,12 +152,19 @@ def _guided(mean, std, x_t, x_prev, j, cons: Constraints, scale, temperature, go
     x_{horizon-1}, which must stay reachable under the velocity and acceleration bounds
     (``_goal_reach``); ``horizon`` is a Python int."""
     std = std * temperature
-    via_mean, via_var = _via_factor(cons, scale, j, x_t)
-    exact = via_var == 0.0
-    precision = 1.0 / jnp.square(std) + jnp.where(jnp.isinf(via_var), 0.0, 1.0 / jnp.where(exact, 1.0, via_var))
-    post_mean = (mean / jnp.square(std) + jnp.where(jnp.isinf(via_var) | exact, 0.0, via_mean / via_var)) / precision
-    post_mean = jnp.where(exact, via_mean, post_mean)
-    post_std = jnp.where(exact, 0.0, jax.lax.rsqrt(precision))
+    if known_kind(cons, "via") is False:  # the program knows there is no via point: no product
+        post_mean, post_std = mean, std
+    else:
+        via_mean, via_var = _via_factor(cons, scale, j, x_t)
+        exact, none = via_var == 0.0, jnp.isinf(via_var)  # none: no via point ahead
+        precision = 1.0 / jnp.square(std) + jnp.where(none, 0.0, 1.0 / jnp.where(exact, 1.0, via_var))
+        post_mean = (mean / jnp.square(std) + jnp.where(none | exact, 0.0, via_mean / via_var)) / precision
+        # without a via point ahead, the predictive itself rather than its product's rounding
+        post_mean = jnp.where(exact, via_mean, jnp.where(none, mean, post_mean))
+        post_std = jnp.where(exact, 0.0, jnp.where(none, std, jax.lax.rsqrt(precision)))
+    if known_kind(cons, "bounds") is False:  # every interval open, and no reach lines without motion bounds
+        infinite = jnp.full_like(mean, jnp.inf)
+        return Guided(post_mean, post_std, -infinite, infinite, jnp.asarray(True))
     lower = jnp.maximum(
         cons.position.lower, jnp.maximum(x_t + cons.velocity.lower, 2 * x_t - x_prev + cons.acceleration.lower)
     )

@@ -136,8 +136,8 @@ inline void guided_predictive(int64_t d, const float* mean, const float* std_, c
     const bool exact = vv == 0.0f, none = std::isinf(vv);
     const float precision = 1.0f / sd2 + (none ? 0.0f : 1.0f / (exact ? 1.0f : vv));
     const float post = (mean[i] / sd2 + ((none || exact) ? 0.0f : via_mean[i] / vv)) / precision;
-    g.mean[i] = exact ? via_mean[i] : post;
-    g.std[i] = exact ? 0.0f : 1.0f / std::sqrt(precision);
+    g.mean[i] = exact ? via_mean[i] : none ? mean[i] : post;  // no via point ahead: the predictive itself
+    g.std[i] = exact ? 0.0f : none ? sd : 1.0f / std::sqrt(precision);
     float lower = std::max(box.position_lower[i], std::max(x_t[i] + box.velocity_lower[i],
                                                            2.0f * x_t[i] - x_prev[i] + box.acceleration_lower[i]));
     float upper = std::min(box.position_upper[i], std::min(x_t[i] + box.velocity_upper[i],
