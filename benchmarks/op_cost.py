@@ -39,31 +39,27 @@ def main() -> None:
             x = jax.lax.optimization_barrier(x)
         return x, None
 
-    run = jax.jit(lambda x: jax.lax.scan(body, x, None, length=STEPS)[0])
-    x = jnp.ones((25, 32))
-    run(x).block_until_ready()
-    times = []
-    for _ in range(args.repeat):
-        start = time.perf_counter()
-        run(x).block_until_ready()
-        times.append(time.perf_counter() - start)
-    median = sorted(times)[len(times) // 2]
+    median = median_scan_seconds(body, jnp.ones((25, 32)), args.repeat)
     print(f"{args.kind}, {args.ops} ops per step: {median * 1e3:.3f} ms per scan, "
           f"{median / STEPS / args.ops * 1e6:.2f} us per op and step ({jax.devices()[0]})")  # fmt: skip
 
 
-def matmul_throughput(repeat: int, n: int = 256) -> None:
-    """Prints the float32 GFLOP/s of an (n, n) @ (n, n) product in a 62-step scan."""
-    a = jax.random.normal(jax.random.key(0), (n, n)) / n
-    run = jax.jit(lambda x: jax.lax.scan(lambda x, _: (x @ a, None), x, None, length=STEPS)[0])
-    x = jnp.eye(n)
+def median_scan_seconds(body, x, repeat: int) -> float:
+    """Median seconds of a compiled ``STEPS``-step ``lax.scan`` of ``body`` from ``x``, after a warm-up call."""
+    run = jax.jit(lambda x: jax.lax.scan(body, x, None, length=STEPS)[0])
     run(x).block_until_ready()
     times = []
     for _ in range(repeat):
         start = time.perf_counter()
         run(x).block_until_ready()
         times.append(time.perf_counter() - start)
-    median = sorted(times)[len(times) // 2]
+    return sorted(times)[len(times) // 2]
+
+
+def matmul_throughput(repeat: int, n: int = 256) -> None:
+    """Prints the float32 GFLOP/s of an (n, n) @ (n, n) product in a 62-step scan."""
+    a = jax.random.normal(jax.random.key(0), (n, n)) / n
+    median = median_scan_seconds(lambda x, _: (x @ a, None), jnp.eye(n), repeat)
     print(f"matmul ({n}, {n}) @ ({n}, {n}): {median / STEPS * 1e6:.1f} us each, "
           f"{2 * n**3 * STEPS / median / 1e9:.1f} GFLOP/s ({jax.devices()[0]})")  # fmt: skip
 
