@@ -429,7 +429,8 @@ def test_select_call_equals_the_scores_and_top_k(bounded, spheres, known, monkey
         cand, _, logp, total = beam_module.score_predictive(u, pred, mean, std, x_t, score, j, cons, norm, None,
                                                             goal=g, horizon=horizon)  # fmt: skip
         top, index = jax.lax.top_k(total.reshape(-1), S)
-        fused = beam_module.select_candidates(u, pred, mean, std, x_t, score, j, cons, norm,
+        draws = jnp.full((horizon - 2, *u.shape), 0.5).at[j - 1].set(u)  # every step's: the call reads row j - 1
+        fused = beam_module.select_candidates(draws, pred, mean, std, x_t, score, j, cons, norm,
                                               goal=g, horizon=horizon, k=S)  # fmt: skip
         seen = jnp.stack([pred.wide.any(), (score[:, None] + logp > total).any()])  # widened, penalised
         return (top, index, cand.reshape(-1, 3)[index], logp.reshape(-1)[index]), fused, seen

@@ -265,15 +265,21 @@ def _cpu_select(kinematics) -> bool:
     return kinematics is None and cpu_kernel.switched_on(CPU_SELECT, "CPU_SELECT")
 
 
-def select_candidates(u, predictive: BeamPredictive, mean, std, x_t, score, j, cons, norm, *, goal, horizon, k):
+def select_candidates(draws, predictive: BeamPredictive, mean, std, x_t, score, j, cons, norm, *, goal, horizon,
+                      k):  # fmt: skip
     """:func:`score_predictive` and ``top_k`` of the totals as one call (``CPU_SELECT``) from the
-    uniforms ``u`` (B, R, d): the ``k`` best totals, their flat indices (k,), the candidates (k, d)
-    and their log-densities (k,)."""
+    uniforms ``draws`` (S, B, R, d) of every step, sample ``j`` drawn from row ``j - 1`` (clamped; read
+    inside the call where it draws the candidates itself): the ``k`` best totals, their flat
+    indices (k,), the candidates (k, d) and their log-densities (k,)."""
     from guided_jax.decode import cpu_kernel
 
     guided = predictive.guided
     quantile = _known_unbounded(cons)  # the call draws by ndtri(u) itself
-    samples = u if quantile else jnp.moveaxis(_candidates(_dimension_major(u), predictive, cons, j), 0, -1)
+    if quantile:
+        samples = draws
+    else:
+        u = draws[jnp.clip(j - 1, 0, draws.shape[0] - 1)]
+        samples = jnp.moveaxis(_candidates(_dimension_major(u), predictive, cons, j), 0, -1)[None]
     return cpu_kernel.beam_select(
         samples, guided.mean, guided.std, predictive.wide, mean, std, x_t, score, norm, goal, j, cons.obstacles,
         quantile=quantile, horizon=horizon, lookahead=OBSTACLE_LOOKAHEAD, widen=EXPLORE_NEAR_OBSTACLES,
@@ -316,16 +322,16 @@ def beam_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, z
         return beam_predictive(mean, std, x_t, x_prev, j, ncons, cons, norm, temperature, kinematics, goal=g,
                                horizon=horizon, candidates=S)  # fmt: skip
 
-    def select(pred, mean, std, x_t, score, j, u):
-        """The top S of the candidates of sample j: their scores, parents, samples, log-densities
-        and feasibility."""
+    def select(pred, mean, std, x_t, score, j):
+        """The top S of the candidates of sample j (drawn from draws[j - 1]): their scores,
+        parents, samples, log-densities and feasibility."""
         if fused:
-            top_score, index, x, x_logp = select_candidates(u, pred, mean, std, x_t, score, j, cons, norm, goal=g,
-                                                            horizon=horizon, k=S)  # fmt: skip
+            top_score, index, x, x_logp = select_candidates(draws, pred, mean, std, x_t, score, j, cons, norm,
+                                                            goal=g, horizon=horizon, k=S)  # fmt: skip
             parent = index // S
             return top_score, parent, x, x_logp, pred.guided.feasible[parent]
         cand, cand_ok, cand_logp, total = score_predictive(
-            u, pred, mean, std, x_t, score, j, cons, norm, kinematics, goal=g, horizon=horizon
+            draws[j - 1], pred, mean, std, x_t, score, j, cons, norm, kinematics, goal=g, horizon=horizon
         )  # (S, S, d), (S, S), (S, S), (S, S)
         top_score, index = top_k(total.reshape(-1), S)
         x = cand.reshape(-1, cand.shape[-1])[index]
@@ -336,11 +342,10 @@ def beam_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, z
     # Carried, XLA copied the values it holds unchanged (the model's std, True) into the loop's state.
     carried = not (fused and _known_unbounded(cons))
 
-    def step(state, inputs):
+    def step(state, j):
         cache, mean, std, x_t, x_prev, pred, score, logp, body, feasible = state
-        j, u = inputs
         pred = pred if carried else predictive(mean, std, x_t, x_prev, j)
-        top_score, parent, x, x_logp, x_ok = select(pred, mean, std, x_t, score, j, u)
+        top_score, parent, x, x_logp, x_ok = select(pred, mean, std, x_t, score, j)
         if lineage:  # j - 1 is in range: an update without .at's bounds check (three ops a step)
             body = jax.lax.dynamic_update_index_in_dim(body, x, j - 1, 0)
         else:
@@ -356,10 +361,10 @@ def beam_generate(model: TrajectoryModel, start, goal, cons: Constraints, key, z
     draws = jax.vmap(lambda k: step_draws(k, S, S, s.shape[0]))(threefry.split(key, horizon - 2))
     first = predictive(mean, std, x_t, x_prev, 1) if carried else None
     state = (cache, mean, std, x_t, x_prev, first, score, logp, body, feasible)
-    state, _ = jax.lax.scan(step, state, (jnp.arange(1, last), draws[:-1]))
+    state, _ = jax.lax.scan(step, state, jnp.arange(1, last))
     cache, mean, std, x_t, x_prev, pred, score, logp, body, feasible = state
     pred = pred if carried else predictive(mean, std, x_t, x_prev, last)
-    score, parent, x, x_logp, x_ok = select(pred, mean, std, x_t, score, last, draws[-1])
+    score, parent, x, x_logp, x_ok = select(pred, mean, std, x_t, score, last)
     best = jnp.argmax(score)
     logp, feasible, history = logp[parent] + x_logp, feasible[parent] & x_ok, parent[best]
     if lineage:  # sample j (1 .. horizon - 3) is the token at cache position j + 1

@@ -374,7 +374,8 @@ def _sphere_arrays(spheres) -> tuple:
 def beam_select(samples, guided_mean, guided_std, wide, mean, std, last, score, norm, goal, j, spheres, *,
                 quantile: bool, horizon: int, lookahead: int, widen: float, grow: float, k: int):  # fmt: skip
     """One beam-search step's candidates, scores and top ``k`` as one call (``beam_select.cc``,
-    shapes there): ``samples`` (B, R, d) are uniform draws (``quantile``) or the candidates;
+    shapes there): ``samples`` (S, B, R, d) are the uniform draws of every step (``quantile``: sample
+    ``j`` reads row ``j - 1``, clamped) or the step's candidates (S = 1);
     the guided predictive (B, d) per beam, ``wide`` (B, R), the model's ``mean``/``std`` (B, d), the
     beams' ``last`` samples (B, d) and ``score`` (B,), the normaliser ``norm`` (end-effector points:
     ``norm.decode``), ``goal`` (d,), the sample index ``j`` and the ``spheres``. Returns the ``k``

@@ -3,8 +3,10 @@
 // gathers of the chosen candidates compute for an end-effector model, in one pass instead of
 // three calls (the normal quantile, the swept-step sphere penalty, the top-k) and ~12 small XLA
 // ops between them (benchmarks/RESULTS.md, session 24).
-//   samples (B, R, d) f32   quantile = 1: the candidates' uniform draws u; quantile = 0: the
-//                           candidates themselves (drawn by XLA: bounded predictives)
+//   samples (S, B, R, d) f32   quantile = 1: the candidates' uniform draws u of every step (sample
+//                           j reads row min(max(j - 1, 0), S - 1): no XLA slice of them per step,
+//                           ~3 us each in a profile); quantile = 0: the candidates themselves (S = 1,
+//                           drawn by XLA: bounded predictives)
 //   gmean, gstd (B, d) f32  each beam's guided predictive (std 0: a via point, the mean itself)
 //   wide (B, R) pred        candidates drawn with the guided std times `widen`
 //   mean, std, log_std (B, d) f32   the model's predictive, whose log-density scores the
@@ -76,19 +78,19 @@ ffi::Error BeamSelectImpl(ffi::AnyBuffer samples, ffi::AnyBuffer gmean, ffi::Any
                           ffi::Result<ffi::AnyBuffer> x, ffi::Result<ffi::AnyBuffer> logp, int64_t quantile,
                           int64_t horizon, int64_t lookahead, float widen, float grow) {
   const auto sdims = samples.dimensions(), odims = radius.dimensions(), tdims = top->dimensions();
-  if (sdims.size() < 3 || odims.size() < 1 || tdims.size() < 1)
-    return ffi::Error::InvalidArgument("beam_select: samples (B, R, d), radius (O,) and top (k,) expected");
+  if (sdims.size() < 4 || odims.size() < 1 || tdims.size() < 1)
+    return ffi::Error::InvalidArgument("beam_select: samples (S, B, R, d), radius (O,) and top (k,) expected");
   const size_t rank = sdims.size();
   Selection c{sdims[rank - 1], sdims[rank - 3], sdims[rank - 2], odims[odims.size() - 1], tdims[tdims.size() - 1],
               horizon, lookahead, grow};
-  const int64_t d = c.d, B = c.B, R = c.R, O = c.O;
-  if (c.k < 1 || c.k > B * R || B * R > 0x7FFFFFFF)
-    return ffi::Error::InvalidArgument("beam_select: need 1 <= k <= B R < 2^31");
+  const int64_t d = c.d, B = c.B, R = c.R, O = c.O, S = sdims[rank - 4];
+  if (c.k < 1 || c.k > B * R || B * R > 0x7FFFFFFF || S < 1)
+    return ffi::Error::InvalidArgument("beam_select: need 1 <= k <= B R < 2^31 and S >= 1");
   if (O > 0 && d != 3) return ffi::Error::InvalidArgument("beam_select: spheres need end-effector points (d = 3)");
   Batching batch;
   for (size_t a = 0; a + 1 < tdims.size(); ++a) batch.shape.push_back(tdims[a]), batch.count *= tdims[a];
   const auto s32 = ffi::DataType::S32, pred = ffi::DataType::PRED;
-  const Input inputs[] = {{samples, 3, d * B * R}, {gmean, 2, B * d},   {gstd, 2, B * d},  {wide, 2, B * R, pred},
+  const Input inputs[] = {{samples, 4, S * d * B * R}, {gmean, 2, B * d},   {gstd, 2, B * d},  {wide, 2, B * R, pred},
                           {mean, 2, B * d},        {std_, 2, B * d},    {log_std, 2, B * d}, {last, 2, B * d},
                           {score, 1, B},           {scale, 1, d},       {offset, 1, d},    {goal, 1, d},
                           {step, 0, 1, s32},       {center, 2, 3 * O},  {radius, 1, O},    {weight, 1, O},
@@ -101,8 +103,10 @@ ffi::Error BeamSelectImpl(ffi::AnyBuffer samples, ffi::AnyBuffer gmean, ffi::Any
     int64_t at[17];
     batch_offsets(batch, inputs, n, at);
     const auto f = [&](int i) { return inputs[i].buffer.typed_data<float>() + at[i]; };
-    beam_select(c, quantile != 0, widen, f(0), f(1), f(2), wide.typed_data<bool>() + at[3], f(4), f(5), f(6), f(7), f(8), f(9), f(10), f(11),
-                step.typed_data<int32_t>()[at[12]], f(13), f(14), f(15), f(16), top->typed_data<float>() + n * c.k,
+    const int64_t j = step.typed_data<int32_t>()[at[12]];
+    const float* samples_of_j = f(0) + std::min(std::max<int64_t>(j - 1, 0), S - 1) * B * R * d;
+    beam_select(c, quantile != 0, widen, samples_of_j, f(1), f(2), wide.typed_data<bool>() + at[3], f(4), f(5), f(6), f(7), f(8), f(9), f(10), f(11),
+                j, f(13), f(14), f(15), f(16), top->typed_data<float>() + n * c.k,
                 index->typed_data<int32_t>() + n * c.k, x->typed_data<float>() + n * c.k * d,
                 logp->typed_data<float>() + n * c.k, scratch);
   }
