@@ -386,10 +386,11 @@ class Generator:
     """:func:`generate` for one model, for many calls from Python: ``gen = Generator(model)``,
     then ``gen(start, goal, constraints, key=key, beam_size=25)`` with generate's arguments.
 
-    The same trajectories (to float32 rounding), faster per call: the model is compiled into the
-    program as constants, so a call does not flatten its ~170 arrays (on this CPU beam-1 calls
-    took 4.62 against generate()'s 6.57 ms median, beam 25 29.51 against 31.45: benchmarks/
-    RESULTS.md, session 18). Arguments
+    The same trajectories (to float32 rounding), a little faster per call: the model is compiled
+    into the program as constants, so a call passes none of its arrays. Since generate() keeps a
+    model's flattened arrays (session 28) the gap is small: on this CPU at width 64, beam 1 took
+    1.26 against 1.33-1.41 ms, beam 25 7.47-7.53 against 7.57-7.58 ms (session 18, before: 4.62
+    against 6.57 ms at beam 1; benchmarks/RESULTS.md). Arguments
     are checked as by ``generate``; ``jax.vmap`` over a call works as over ``generate``. One
     compilation per generator, argument shapes and static arguments; the model must be concrete.
     """
