@@ -335,15 +335,12 @@ def _flat_model(model: TrajectoryModel, use_demo: bool) -> tuple:
     """(treedef, leaves) of ``model`` for :func:`_generate`: its dense layers input-major (their
     weights transposed once, here), without the posterior encoder unless ``use_demo`` (fewer
     arrays to pass); kept while the model lives where its leaves are concrete."""
-    kept = _flat_models.get(model, use_demo)
-    if kept is not None:
-        return kept
-    used = model if use_demo else eqx.tree_at(lambda m: m.cvae.posterior_net, model, None)
-    leaves, treedef = jax.tree.flatten(input_major(used))
-    leaves = tuple(leaves)
-    if _is_concrete(*leaves):  # a traced model (generate under jit with the model traced) is new each trace
-        _flat_models.put(model, (treedef, leaves), use_demo)
-    return treedef, leaves
+
+    def prepare(model):
+        used = model if use_demo else eqx.tree_at(lambda m: m.cvae.posterior_net, model, None)
+        return input_major(used)
+
+    return _flat_models.flattened(model, prepare, use_demo)
 
 
 def generate(

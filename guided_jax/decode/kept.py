@@ -1,13 +1,15 @@
 """Values derived from immutable objects (a model, a decoder, a ``Constraints`` value), kept
 while those objects live, so that a call with the same object skips the work: the packed decoder
 weights (``cpu_kernel.packed_weights``), a model's flattened arrays and a checked ``Constraints``
-value (``stream.stream_step``)."""
+value (``stream.stream_step`` and ``generate``)."""
 
 from __future__ import annotations
 
 import functools
 import threading
 import weakref
+
+import jax
 
 
 class KeptWhileAlive:
@@ -30,6 +32,19 @@ class KeptWhileAlive:
             while len(self.entries) >= self.size:
                 self.entries.pop(next(iter(self.entries)))
             self.entries[key] = (weakref.ref(obj, functools.partial(self._forget, key)), value)
+
+    def flattened(self, obj, prepare, *extra) -> tuple:
+        """(treedef, leaves) of ``prepare(obj)`` (a pytree), kept for ``obj`` and ``extra`` where the
+        leaves are concrete (a traced object is new in each trace): what a jitted call takes in
+        place of a model whose ~100 Equinox modules would be flattened again on every call."""
+        kept = self.get(obj, *extra)
+        if kept is not None:
+            return kept
+        leaves, treedef = jax.tree.flatten(prepare(obj))
+        leaves = tuple(leaves)
+        if not any(isinstance(a, jax.core.Tracer) for a in leaves):
+            self.put(obj, (treedef, leaves), *extra)
+        return treedef, leaves
 
     def __contains__(self, key) -> bool:
         return key in self.entries

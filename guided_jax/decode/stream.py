@@ -382,14 +382,10 @@ _flat_models = KeptWhileAlive(4)
 def _flat_model(model: TrajectoryModel) -> tuple:
     """(treedef, leaves) of ``model`` without its encoders (which a tick does not read), kept
     while the model lives where its leaves are concrete."""
-    kept = _flat_models.get(model)
-    if kept is not None:
-        return kept
+
     # the tick reads the decoder and the normaliser alone: the encoders' ~70 arrays stay out of
     # the program's arguments (each costs its dispatch)
-    ticking = eqx.tree_at(lambda m: (m.cvae.posterior_net, m.cvae.prior_net), model, (None, None))
-    leaves, treedef = jax.tree.flatten(ticking)
-    leaves = tuple(leaves)
-    if _is_concrete(*leaves):  # a traced model (stream_step under jit or vmap) is new each trace
-        _flat_models.put(model, (treedef, leaves))
-    return treedef, leaves
+    def ticking(model):
+        return eqx.tree_at(lambda m: (m.cvae.posterior_net, m.cvae.prior_net), model, (None, None))
+
+    return _flat_models.flattened(model, ticking)
