@@ -266,6 +266,8 @@ def test_stream_step_keeps_a_models_leaves_while_it_lives_and_runs_traced(model)
     gives the eager setpoints."""
     import gc
 
+    from guided_jax.decode.generate import _prepared_values  # shared with generate
+
     m, data = model
     start, goal, cons = _tick_cons(data)
     copy = jax.tree.map(lambda a: a + 0, m)  # the same weights, another object
@@ -278,7 +280,7 @@ def test_stream_step_keeps_a_models_leaves_while_it_lives_and_runs_traced(model)
     np.testing.assert_allclose(traced, setpoint, rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(traced_after.pending, after.pending, rtol=1e-6, atol=1e-7)
     key, checked = (id(copy),), (id(cons), 3, H, None)
-    assert checked in stream._prepared_values  # the constraints checked once, kept while they live
+    assert checked in _prepared_values  # the constraints checked once, kept while they live
     del copy, state, after, again, traced_after, cons
     gc.collect()
-    assert key not in stream._flat_models and checked not in stream._prepared_values
+    assert key not in stream._flat_models and checked not in _prepared_values

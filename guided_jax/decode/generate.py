@@ -428,7 +428,7 @@ def _arguments(model, start, goal, constraints, key, demo, beam_size, search, te
     _check_key(key)
     if not isinstance(joint_limits, bool):
         raise ValueError(f"joint_limits must be True or False, got {joint_limits!r}")
-    constraints = _checked_constraints(constraints, d, horizon)
+    constraints = _prepared_kept(constraints, d, horizon, None)  # the joint range: inside the program
     if search == "cbs" and _is_concrete(constraints.via.active) and not np.asarray(constraints.via.active).any():
         raise ValueError('search="cbs" needs at least one via point (constraints with a ViaPoint); use search="beam"')
     use_demo = demo is not None
@@ -447,20 +447,32 @@ def _arguments(model, start, goal, constraints, key, demo, beam_size, search, te
     return (start, goal, constraints, key, demo, _scalar(temperature), joint_range, kinematics), static
 
 
-# The last few Constraints values checked by generate(), while they live (immutable: the same
-# object, the same checks; ~30 us a call on this CPU), as stream_step keeps its own.
-_checked_values = KeptWhileAlive(8)
+def _prepared(constraints, d: int, horizon: int, robot: str | None) -> Constraints:
+    """``constraints`` checked for the model (and within the joint range of ``robot``)."""
+    cons = as_constraints(constraints, d, horizon)
+    return cons if robot is None else _within_jit(cons, *_joint_range(robot, d))
 
 
-def _checked_constraints(constraints, d: int, horizon: int) -> Constraints:
-    """``as_constraints(constraints, d, horizon)``, its checks skipped for a concrete
-    ``Constraints`` value already checked for ``d`` and ``horizon``."""
-    if isinstance(constraints, Constraints) and _checked_values.get(constraints, d, horizon):
-        return constraints
-    checked = as_constraints(constraints, d, horizon)
-    if checked is constraints and _is_concrete(*jax.tree.leaves(checked)):
-        _checked_values.put(constraints, True, d, horizon)
-    return checked
+# The last few ``Constraints`` values checked by generate and stream_step, while they live (immutable:
+# the same object, the same checks), as StreamStepper keeps its last one: a control loop that passes
+# the same value every tick checks it once (~35 us a tick on this CPU, session 25; generate's argument
+# checks 189 -> 81 us, session 28).
+_prepared_values = KeptWhileAlive(8)
+_UNCHANGED = object()  # kept for a value that _prepared returned as it was
+
+
+def _prepared_kept(constraints, d: int, horizon: int, robot: str | None) -> Constraints:
+    """:func:`_prepared`, kept for a concrete ``Constraints`` value."""
+    if not isinstance(constraints, Constraints):
+        return _prepared(constraints, d, horizon, robot)
+    kept = _prepared_values.get(constraints, d, horizon, robot)
+    if kept is not None:
+        return constraints if kept is _UNCHANGED else kept
+    prepared = _prepared(constraints, d, horizon, robot)
+    if _is_concrete(*jax.tree.leaves(constraints), *jax.tree.leaves(prepared)):  # never keep a tracer
+        own = _UNCHANGED if prepared is constraints else prepared  # no strong reference to the value itself
+        _prepared_values.put(constraints, own, d, horizon, robot)
+    return prepared
 
 
 _last_kinds: tuple | None = None  # (weak reference to a Constraints value, its kinds)

@@ -34,11 +34,11 @@ from guided_jax.decode.generate import (
     VIA_TOLERANCE,
     _check_key,
     _check_temperature,
-    _joint_range,
     _normalised,
     _point,
+    _prepared,
+    _prepared_kept,
     _robot_kinematics,
-    _within_jit,
     latent,
 )
 from guided_jax.decode.kept import KeptWhileAlive
@@ -249,33 +249,6 @@ def _observation(observed, d: int):
     if not isinstance(observed, jax.core.Tracer) and not np.isfinite(np.asarray(observed)).all():
         raise ValueError(f"observed must be finite, got {np.asarray(observed).tolist()}")
     return observed, _flag(True)
-
-
-def _prepared(constraints, d: int, horizon: int, robot: str | None) -> Constraints:
-    """``constraints`` checked for the model (and within the joint range of ``robot``)."""
-    cons = as_constraints(constraints, d, horizon)
-    return cons if robot is None else _within_jit(cons, *_joint_range(robot, d))
-
-
-# The last few ``Constraints`` values checked by stream_step, while they live (immutable: the same
-# object, the same checks), as StreamStepper keeps its last one: a control loop that passes the
-# same value every tick checks it once (~35 us a tick on this CPU, session 25).
-_prepared_values = KeptWhileAlive(8)
-_UNCHANGED = object()  # kept for a value that _prepared returned as it was
-
-
-def _prepared_kept(constraints, d: int, horizon: int, robot: str | None) -> Constraints:
-    """:func:`_prepared`, kept for a concrete ``Constraints`` value."""
-    if not isinstance(constraints, Constraints):
-        return _prepared(constraints, d, horizon, robot)
-    kept = _prepared_values.get(constraints, d, horizon, robot)
-    if kept is not None:
-        return constraints if kept is _UNCHANGED else kept
-    prepared = _prepared(constraints, d, horizon, robot)
-    if _is_concrete(*jax.tree.leaves(constraints), *jax.tree.leaves(prepared)):  # never keep a tracer
-        own = _UNCHANGED if prepared is constraints else prepared  # no strong reference to the value itself
-        _prepared_values.put(constraints, own, d, horizon, robot)
-    return prepared
 
 
 @functools.cache
